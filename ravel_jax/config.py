@@ -1,0 +1,177 @@
+"""Model configurations: Gemma experts, the SigLIP tower, and pi0 / pi0.5 on top.
+
+Configs are frozen dataclasses. `Pi0Config.create(rngs)` builds the model it describes. Named
+presets follow openpi: Gemma variants `dummy`, `gemma_300m`, `gemma_2b`; SigLIP `So400m/14`.
+Any other size is a plain constructor call, for example
+`GemmaConfig(width=512, depth=6, mlp_dim=2048, num_heads=8, num_kv_heads=2, head_dim=64)`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+PALIGEMMA_VOCAB_SIZE = 257152
+IMAGE_KEYS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+IMAGE_RESOLUTION = (224, 224)
+
+
+@dataclasses.dataclass(frozen=True)
+class GemmaConfig:
+    """One Gemma expert. `num_heads * head_dim` need not equal `width`."""
+
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+
+    def __post_init__(self):
+        if self.num_heads % self.num_kv_heads:
+            raise ValueError(
+                f"num_heads={self.num_heads} is not a multiple of num_kv_heads={self.num_kv_heads}"
+            )
+
+
+GEMMA_VARIANTS: dict[str, GemmaConfig] = {
+    "dummy": GemmaConfig(width=64, depth=4, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16),
+    "gemma_300m": GemmaConfig(
+        width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256
+    ),
+    "gemma_2b": GemmaConfig(
+        width=2048, depth=18, mlp_dim=16384, num_heads=8, num_kv_heads=1, head_dim=256
+    ),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class SiglipConfig:
+    """SigLIP ViT with a learned position embedding and no pooling (openpi's image tower)."""
+
+    width: int = 1152
+    depth: int = 27
+    mlp_dim: int = 4304
+    num_heads: int = 16
+    patch_size: int = 14
+    image_size: int = 224
+
+    @property
+    def num_patches(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def head_dim(self) -> int:
+        return self.width // self.num_heads
+
+
+SIGLIP_VARIANTS: dict[str, SiglipConfig] = {
+    "So400m/14": SiglipConfig(),
+    # The tower of the openpi fixture (shared/fixtures/openpi_pi05_dummy).
+    "fixture": SiglipConfig(width=48, depth=2, mlp_dim=96, num_heads=3),
+}
+
+
+def gemma_variant(name_or_config: str | GemmaConfig) -> GemmaConfig:
+    if isinstance(name_or_config, GemmaConfig):
+        return name_or_config
+    try:
+        return GEMMA_VARIANTS[name_or_config]
+    except KeyError:
+        raise ValueError(
+            f"unknown Gemma variant {name_or_config!r}; known: {sorted(GEMMA_VARIANTS)}"
+        ) from None
+
+
+def siglip_variant(name_or_config: str | SiglipConfig) -> SiglipConfig:
+    if isinstance(name_or_config, SiglipConfig):
+        return name_or_config
+    try:
+        return SIGLIP_VARIANTS[name_or_config]
+    except KeyError:
+        raise ValueError(
+            f"unknown SigLIP variant {name_or_config!r}; known: {sorted(SIGLIP_VARIANTS)}"
+        ) from None
+
+
+@dataclasses.dataclass(frozen=True)
+class Pi0Config:
+    """pi0 (`pi05=False`) or pi0.5 (`pi05=True`), as openpi's `Pi0Config` defines them.
+
+    `dtype` is the activation dtype (openpi's `dtype`); parameters are created in float32 and
+    may be cast (openpi serves every leaf in bfloat16).
+    """
+
+    pi05: bool = True
+    vlm: GemmaConfig = GEMMA_VARIANTS["gemma_2b"]
+    expert: GemmaConfig = GEMMA_VARIANTS["gemma_300m"]
+    vision: SiglipConfig = SIGLIP_VARIANTS["So400m/14"]
+    vocab_size: int = PALIGEMMA_VOCAB_SIZE
+    action_dim: int = 32
+    action_horizon: int = 50
+    max_token_len: int | None = None
+    dtype: Literal["bfloat16", "float32"] = "bfloat16"
+    image_keys: tuple[str, ...] = IMAGE_KEYS
+
+    def __post_init__(self):
+        if self.max_token_len is None:
+            object.__setattr__(self, "max_token_len", 200 if self.pi05 else 48)
+        for field in ("depth", "num_heads", "num_kv_heads", "head_dim"):
+            if getattr(self.vlm, field) != getattr(self.expert, field):
+                raise ValueError(
+                    f"the VLM and the action expert must share {field}: "
+                    f"{getattr(self.vlm, field)} != {getattr(self.expert, field)}"
+                )
+        if self.dtype not in ("bfloat16", "float32"):
+            raise ValueError(f"dtype must be 'bfloat16' or 'float32', got {self.dtype!r}")
+
+    @classmethod
+    def from_variants(
+        cls,
+        paligemma_variant: str = "gemma_2b",
+        action_expert_variant: str = "gemma_300m",
+        vision_variant: str = "So400m/14",
+        **kwargs,
+    ) -> "Pi0Config":
+        return cls(
+            vlm=gemma_variant(paligemma_variant),
+            expert=gemma_variant(action_expert_variant),
+            vision=siglip_variant(vision_variant),
+            **kwargs,
+        )
+
+    @property
+    def kind(self) -> str:
+        return "pi05" if self.pi05 else "pi0"
+
+    @property
+    def prefix_len(self) -> int:
+        return len(self.image_keys) * self.vision.num_patches + self.max_token_len
+
+    @property
+    def suffix_len(self) -> int:
+        return self.action_horizon + (0 if self.pi05 else 1)
+
+    def replace(self, **changes) -> "Pi0Config":
+        return dataclasses.replace(self, **changes)
+
+    def create(self, rngs):
+        """Builds the `Pi0` model this config describes (float32 parameters)."""
+        from ravel_jax.models.pi0 import Pi0
+
+        return Pi0(self, rngs=rngs)
+
+
+def fixture_config(**changes) -> Pi0Config:
+    """The configuration of shared/fixtures/openpi_pi05_dummy (and of the bundled checkpoint)."""
+    base = Pi0Config.from_variants(
+        "dummy",
+        "dummy",
+        "fixture",
+        pi05=True,
+        vocab_size=1024,
+        action_dim=32,
+        action_horizon=10,
+        max_token_len=48,
+    )
+    return base.replace(**changes)
