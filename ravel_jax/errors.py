@@ -19,3 +19,7 @@ class NormStatsError(RavelError):
 
 class ObservationError(RavelError):
     """An observation lacks a camera, state or prompt, or one of them has the wrong shape."""
+
+
+class TokenizerError(RavelError):
+    """The SentencePiece model file is missing or cannot be loaded."""

@@ -1,0 +1,209 @@
+"""openpi's policy input and output transforms for pi0 / pi0.5, as one small object.
+
+Inference input, per example (openpi's `Normalize`, `ResizeImages`, `TokenizePrompt`,
+`PadStatesAndActions`, then batching and `Observation.from_dict`):
+
+    raw = {"image": {camera key: [h, w, 3] uint8, or float in [-1, 1]},
+           "image_mask": {camera key: bool} (optional, default True),
+           "state": [d] raw robot state,
+           "prompt": str}
+    -> state normalised with the `state` stats (quantile for pi0.5, z-score for pi0)
+    -> prompt tokenized (pi0.5 discrete-state format when `discrete_state_input`)
+    -> state zero-padded to action_dim; images resized with pad to 224 x 224
+    -> a batched `Observation`.
+
+This is the layout openpi's robot-specific input transforms (`LiberoInputs`, `DroidInputs`)
+produce; `libero_inputs` maps the LIBERO client's dict to it.
+
+Output: model actions [B, H, action_dim] (normalised) -> unnormalised with the `actions` stats ->
+the robot's first `robot_action_dim` dims. Training: raw action chunks [..., H, d] -> normalised
+-> zero-padded to action_dim.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from ravel_jax.config import IMAGE_RESOLUTION, Pi0Config
+from ravel_jax.errors import ObservationError
+from ravel_jax.image_tools import resize_with_pad, resize_with_pad_jax, to_uint8
+from ravel_jax.normalize import NormStats, normalize, pad_to_dim, unnormalize
+from ravel_jax.observation import Observation
+from ravel_jax.tokenizer import PaligemmaTokenizer
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyTransforms:
+    """Input, output and training-target transforms of one policy.
+
+    `norm_stats` maps "state" and "actions" to their stats (e.g. from `load_norm_stats`).
+    `robot_action_dim` is how many action dims the robot takes (openpi's output slicing, e.g. 7
+    for LIBERO). Build it from a model config with `from_config`.
+    """
+
+    norm_stats: Mapping[str, NormStats]
+    tokenizer: PaligemmaTokenizer
+    image_keys: tuple[str, ...]
+    action_dim: int
+    robot_action_dim: int
+    use_quantiles: bool
+    discrete_state_input: bool
+    image_resolution: tuple[int, int] = IMAGE_RESOLUTION
+
+    def __post_init__(self):
+        if self.robot_action_dim > self.action_dim:
+            raise ValueError(
+                f"robot_action_dim={self.robot_action_dim} exceeds the model's action_dim={self.action_dim}"
+            )
+
+    @classmethod
+    def from_config(
+        cls,
+        config: Pi0Config,
+        norm_stats: Mapping[str, NormStats],
+        tokenizer_path: str | os.PathLike,
+        *,
+        discrete_state_input: bool | None = None,
+        robot_action_dim: int | None = None,
+    ) -> "PolicyTransforms":
+        """openpi's choices for `config`: quantiles and discrete state input for pi0.5, z-score
+        and no state in the prompt for pi0.
+
+        Pass `discrete_state_input=False` for pi0.5 checkpoints trained without the state in the
+        prompt (`pi05_libero`). `robot_action_dim` defaults to the dims of the `actions` stats.
+        """
+        return cls(
+            norm_stats=norm_stats,
+            tokenizer=PaligemmaTokenizer(tokenizer_path, config.max_token_len),
+            image_keys=config.image_keys,
+            action_dim=config.action_dim,
+            robot_action_dim=(
+                norm_stats["actions"].dim if robot_action_dim is None else robot_action_dim
+            ),
+            use_quantiles=config.pi05,
+            discrete_state_input=config.pi05 if discrete_state_input is None else discrete_state_input,
+            image_resolution=(config.vision.image_size, config.vision.image_size),
+        )
+
+    def example(self, raw: Mapping[str, Any]) -> dict[str, Any]:
+        """One raw example -> openpi's unbatched model dict (numpy; images still uint8 or float)."""
+        for key in ("image", "state", "prompt"):
+            if key not in raw:
+                raise ObservationError(f"raw observation has no {key!r} (it has {sorted(raw)})")
+        state = np.asarray(raw["state"])
+        if state.ndim != 1 or state.shape[0] > self.action_dim:
+            raise ObservationError(
+                f"state: expected a vector of at most action_dim={self.action_dim} dims, "
+                f"found shape {list(state.shape)}"
+            )
+        state = normalize(state, self.norm_stats["state"], use_quantiles=self.use_quantiles)
+        tokens, token_mask = self.tokenizer.tokenize(
+            str(raw["prompt"]), state if self.discrete_state_input else None
+        )
+        return {
+            "image": {
+                key: self._resize(key, image) for key, image in raw["image"].items() if key in self.image_keys
+            },
+            "image_mask": {key: _mask(key, mask) for key, mask in raw.get("image_mask", {}).items()},
+            "state": pad_to_dim(state, self.action_dim).astype(np.float32),
+            "tokenized_prompt": tokens,
+            "tokenized_prompt_mask": token_mask,
+        }
+
+    def _resize(self, key: str, image) -> np.ndarray:
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[-1] != 3:
+            raise ObservationError(f"image {key!r}: expected [H, W, 3], found {list(image.shape)}")
+        height, width = self.image_resolution
+        if image.dtype == np.uint8:
+            return resize_with_pad(image, height, width)
+        if np.issubdtype(image.dtype, np.floating):
+            return np.asarray(resize_with_pad_jax(image, height, width))
+        raise ObservationError(f"image {key!r}: expected uint8 or float, found {image.dtype}")
+
+    def observation(self, raw: Mapping[str, Any] | Sequence[Mapping[str, Any]]) -> Observation:
+        """One raw example (batch 1) or a sequence of them -> a validated `Observation`."""
+        examples = [self.example(r) for r in ([raw] if isinstance(raw, Mapping) else raw)]
+        if not examples:
+            raise ObservationError("no examples to batch")
+        images, masks = {}, {}
+        for key in examples[0]["image"]:
+            present = [e["image"].get(key) for e in examples]
+            if any(image is None for image in present):
+                raise ObservationError(f"camera {key!r} is in some examples of the batch but not all")
+            if len({image.dtype for image in present}) != 1:
+                raise ObservationError(f"camera {key!r}: examples mix image dtypes")
+            images[key] = np.stack(present)
+        for key in {k for e in examples for k in e["image_mask"]}:
+            masks[key] = np.array([e["image_mask"].get(key, True) for e in examples])
+        batch = {
+            "image": images,
+            "image_mask": masks,
+            **{
+                name: np.stack([e[name] for e in examples])
+                for name in ("state", "tokenized_prompt", "tokenized_prompt_mask")
+            },
+        }
+        return Observation.from_dict(
+            batch,
+            image_keys=self.image_keys,
+            image_resolution=self.image_resolution,
+            state_dim=self.action_dim,
+            max_token_len=self.tokenizer.max_len,
+        )
+
+    def actions_out(self, actions) -> np.ndarray:
+        """Model actions [..., H, action_dim] (normalised) -> robot actions [..., H, robot_action_dim].
+
+        float64 numpy, as openpi's output transforms return them.
+        """
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.shape[-1] != self.action_dim:
+            raise ObservationError(
+                f"actions: expected last dim action_dim={self.action_dim}, found shape {list(actions.shape)}"
+            )
+        actions = unnormalize(actions, self.norm_stats["actions"], use_quantiles=self.use_quantiles)
+        return actions[..., : self.robot_action_dim]
+
+    def actions_in(self, raw_actions) -> np.ndarray:
+        """Training targets: raw action chunks [..., H, d] -> float32 [..., H, action_dim]."""
+        raw_actions = np.asarray(raw_actions)
+        actions = normalize(raw_actions, self.norm_stats["actions"], use_quantiles=self.use_quantiles)
+        return pad_to_dim(actions, self.action_dim).astype(np.float32)
+
+
+def libero_inputs(raw: Mapping[str, Any]) -> dict[str, Any]:
+    """openpi's LIBERO client dict -> the raw layout `PolicyTransforms.example` reads.
+
+    `raw` = {"observation/image": agent view, "observation/wrist_image": wrist view (HWC or CHW,
+    uint8 or float in [0, 1]), "observation/state": [8], "prompt": str}. As openpi's
+    `LiberoInputs`: float frames become uint8 by `255 * x` truncated, CHW becomes HWC, the right
+    wrist is zeros with mask False.
+    """
+    for key in ("observation/image", "observation/wrist_image", "observation/state", "prompt"):
+        if key not in raw:
+            raise ObservationError(f"LIBERO observation has no {key!r} (it has {sorted(raw)})")
+    base, wrist = (_hwc_uint8(raw[k], k) for k in ("observation/image", "observation/wrist_image"))
+    return {
+        "image": {"base_0_rgb": base, "left_wrist_0_rgb": wrist, "right_wrist_0_rgb": np.zeros_like(base)},
+        "image_mask": {"base_0_rgb": True, "left_wrist_0_rgb": True, "right_wrist_0_rgb": False},
+        "state": np.asarray(raw["observation/state"]),
+        "prompt": raw["prompt"],
+    }
+
+
+def _mask(key: str, mask) -> bool:
+    if np.shape(mask) != () or np.asarray(mask).dtype != np.bool_:
+        raise ObservationError(f"image_mask {key!r}: expected one bool, found {mask!r}")
+    return bool(mask)
+
+
+def _hwc_uint8(image, key: str) -> np.ndarray:
+    image = to_uint8(image)
+    if image.ndim != 3 or 3 not in (image.shape[0], image.shape[-1]):
+        raise ObservationError(f"{key}: expected an [H, W, 3] or [3, H, W] image, found {list(image.shape)}")
+    return image if image.shape[-1] == 3 else np.transpose(image, (1, 2, 0))
