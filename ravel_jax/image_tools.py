@@ -28,11 +28,12 @@ def _fitted_size(height: int, width: int, target_h: int, target_w: int) -> tuple
 
 
 def resize_with_pad(images: np.ndarray, height: int, width: int) -> np.ndarray:
-    """PIL-bilinear resize-with-pad of uint8 RGB images [..., h, w, 3] to [..., height, width, 3]."""
+    """PIL-bilinear resize-with-pad of uint8 RGB [..., h, w, 3] to [..., height, width, 3]."""
     images = np.asarray(images)
     if images.dtype != np.uint8 or images.ndim < 3 or images.shape[-1] != 3:
         raise ObservationError(
-            f"resize_with_pad expects uint8 images [..., H, W, 3], found {images.dtype} {images.shape}"
+            f"resize_with_pad expects uint8 images [..., H, W, 3], "
+            f"found {images.dtype} {images.shape}"
         )
     if images.shape[-3:-1] == (height, width):
         return images
@@ -49,16 +50,22 @@ def resize_with_pad(images: np.ndarray, height: int, width: int) -> np.ndarray:
 def resize_with_pad_jax(images: jax.Array, height: int, width: int) -> jax.Array:
     """Jittable linear resize-with-pad of [B, h, w, C] or [h, w, C] images (uint8 or float)."""
     if images.ndim not in (3, 4):
-        raise ObservationError(f"resize_with_pad_jax expects [B, H, W, C] or [H, W, C], found {images.shape}")
+        raise ObservationError(
+            f"resize_with_pad_jax expects [B, H, W, C] or [H, W, C], found {images.shape}"
+        )
     is_uint8 = images.dtype == jnp.uint8
     if not (is_uint8 or jnp.issubdtype(images.dtype, jnp.floating)):
-        raise ObservationError(f"resize_with_pad_jax expects uint8 or float images, found {images.dtype}")
+        raise ObservationError(
+            f"resize_with_pad_jax expects uint8 or float images, found {images.dtype}"
+        )
     if images.shape[-3:-1] == (height, width):
         return images
     batched = images if images.ndim == 4 else images[None]
     new_h, new_w = _fitted_size(*batched.shape[1:3], height, width)
     resized = jax.image.resize(
-        batched, (batched.shape[0], new_h, new_w, batched.shape[3]), method=jax.image.ResizeMethod.LINEAR
+        batched,
+        (batched.shape[0], new_h, new_w, batched.shape[3]),
+        method=jax.image.ResizeMethod.LINEAR,
     )
     if is_uint8:
         resized = jnp.round(resized).clip(0, 255).astype(jnp.uint8)

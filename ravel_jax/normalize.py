@@ -28,7 +28,7 @@ import json
 import os
 import pathlib
 import tempfile
-from typing import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 
 import jax
 import jax.numpy as jnp
@@ -80,7 +80,7 @@ class NormStats:
     def has_quantiles(self) -> bool:
         return self.q01 is not None
 
-    def equals(self, other: "NormStats") -> bool:
+    def equals(self, other: NormStats) -> bool:
         """Exact equality of every statistic (the `source` label is ignored)."""
         for name in ("mean", "std", "q01", "q99"):
             a, b = getattr(self, name), getattr(other, name)
@@ -196,7 +196,8 @@ def compute_norm_stats(arrays: Iterable[np.ndarray]) -> NormStats:
         if array.ndim == 0 or (rows and array.shape[-1] != rows[0].shape[-1]):
             expected = rows[0].shape[-1] if rows else "at least 1 axis"
             raise NormStatsError(
-                f"compute_norm_stats: array {index} has shape {array.shape}; expected [..., {expected}]"
+                f"compute_norm_stats: array {index} has shape {array.shape}; "
+                f"expected [..., {expected}]"
             )
         rows.append(array.reshape(-1, array.shape[-1]))
     if not rows or sum(len(r) for r in rows) == 0:
@@ -228,7 +229,9 @@ def _check_width(x, stats: NormStats, what: str) -> None:
 
 def _require_quantiles(stats: NormStats) -> None:
     if not stats.has_quantiles:
-        raise NormStatsError(f"{stats.source}: missing 'q01'/'q99', needed for quantile normalization")
+        raise NormStatsError(
+            f"{stats.source}: missing 'q01'/'q99', needed for quantile normalization"
+        )
 
 
 def normalize(x, stats: NormStats, *, use_quantiles: bool):
@@ -270,7 +273,9 @@ def unnormalize(x, stats: NormStats, *, use_quantiles: bool):
 def pad_to_dim(x, dim: int, value: float = 0.0):
     """Pads the last axis of x [..., d] with `value` up to `dim` (d <= dim)."""
     if x.shape[-1] > dim:
-        raise ValueError(f"cannot pad shape {tuple(x.shape)} to {dim} on the last axis: it is wider")
+        raise ValueError(
+            f"cannot pad shape {tuple(x.shape)} to {dim} on the last axis: it is wider"
+        )
     xp, _ = _backend(x)
     widths = [(0, 0)] * (x.ndim - 1) + [(0, dim - x.shape[-1])]
     return xp.pad(x, widths, constant_values=value)

@@ -15,7 +15,8 @@ The camera keys are ordered as the model reads them (openpi: base, left wrist, r
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -55,7 +56,7 @@ class Observation:
         image_resolution: tuple[int, int] = IMAGE_RESOLUTION,
         state_dim: int | None = None,
         max_token_len: int | None = None,
-    ) -> "Observation":
+    ) -> Observation:
         """Builds a validated batch from openpi's dict layout.
 
         `data` = {"image": {key: [B, H, W, 3] uint8 or float in [-1, 1]},
@@ -71,6 +72,10 @@ class Observation:
             if key not in data:
                 raise ObservationError(f"observation has no {key!r} (it has {sorted(data)})")
         raw_images = data["image"]
+        if not isinstance(raw_images, Mapping):
+            raise ObservationError(
+                f"'image' must map camera keys to arrays, found {type(raw_images).__name__}"
+            )
         raw_masks = data.get("image_mask", {})
         batch_sizes: dict[str, int] = {}
 
@@ -105,7 +110,9 @@ class Observation:
                 mask = raw_masks[key]
                 check(f"image_mask {key!r}", mask, ())
                 if _dtype(mask) != np.bool_:
-                    raise ObservationError(f"image_mask {key!r}: expected bool, found {_dtype(mask)}")
+                    raise ObservationError(
+                        f"image_mask {key!r}: expected bool, found {_dtype(mask)}"
+                    )
                 masks[key] = jnp.asarray(mask)
         state_shape = check("state", data["state"], (state_dim,))
         if not np.issubdtype(_dtype(data["state"]), np.floating):
@@ -118,7 +125,8 @@ class Observation:
         check("tokenized_prompt_mask", data["tokenized_prompt_mask"], (tokens_shape[1],))
         if _dtype(data["tokenized_prompt_mask"]) != np.bool_:
             raise ObservationError(
-                f"tokenized_prompt_mask: expected bool, found {_dtype(data['tokenized_prompt_mask'])}"
+                "tokenized_prompt_mask: expected bool, "
+                f"found {_dtype(data['tokenized_prompt_mask'])}"
             )
         if len(set(batch_sizes.values())) != 1:
             raise ObservationError(f"batch sizes disagree: {batch_sizes}")
@@ -134,7 +142,7 @@ class Observation:
         )
 
     @classmethod
-    def zeros(cls, config: Pi0Config, batch: int) -> "Observation":
+    def zeros(cls, config: Pi0Config, batch: int) -> Observation:
         """A placeholder batch of `config`'s shapes, for tracing, tests and benchmarks.
 
         Images and state are 0, every image mask is True, token ids are 0 and every token is
@@ -142,7 +150,9 @@ class Observation:
         """
         size = config.vision.image_size
         return cls(
-            images={key: jnp.zeros((batch, size, size, 3), jnp.float32) for key in config.image_keys},
+            images={
+                key: jnp.zeros((batch, size, size, 3), jnp.float32) for key in config.image_keys
+            },
             image_masks={key: jnp.ones((batch,), jnp.bool_) for key in config.image_keys},
             state=jnp.zeros((batch, config.action_dim), jnp.float32),
             tokenized_prompt=jnp.zeros((batch, config.max_token_len), jnp.int32),

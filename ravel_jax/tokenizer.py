@@ -33,9 +33,10 @@ def clean_prompt(prompt: str) -> str:
 
 
 def discretize_state(state: np.ndarray) -> np.ndarray:
-    """Bins a normalised state [d] into int [d] in -1..255: `digitize(x, linspace(-1,1,257)[:-1]) - 1`.
+    """Bins a normalised state [d] into int [d] in -1..255.
 
-    Values below -1 give -1 and values >= 0.9921875 give 255 (no clipping into 0..255).
+    `digitize(x, linspace(-1, 1, 257)[:-1]) - 1`: values below -1 give -1 and values
+    >= 0.9921875 give 255 (no clipping into 0..255).
     """
     return np.digitize(np.asarray(state), _STATE_BINS) - 1
 
@@ -84,7 +85,9 @@ class PaligemmaTokenizer:
             ids += self._processor.encode("\n")
         return ids
 
-    def tokenize(self, prompt: str, state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def tokenize(
+        self, prompt: str, state: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Returns (ids int32 [max_len], mask bool [max_len]); pass `state` for the pi0.5 format."""
         ids = self.encode_text(prompt, state)
         if len(ids) > self.max_len:

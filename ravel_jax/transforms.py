@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -57,7 +58,8 @@ class PolicyTransforms:
     def __post_init__(self):
         if self.robot_action_dim > self.action_dim:
             raise ValueError(
-                f"robot_action_dim={self.robot_action_dim} exceeds the model's action_dim={self.action_dim}"
+                f"robot_action_dim={self.robot_action_dim} exceeds the model's "
+                f"action_dim={self.action_dim}"
             )
 
     @classmethod
@@ -69,7 +71,7 @@ class PolicyTransforms:
         *,
         discrete_state_input: bool | None = None,
         robot_action_dim: int | None = None,
-    ) -> "PolicyTransforms":
+    ) -> PolicyTransforms:
         """openpi's choices for `config`: quantiles and discrete state input for pi0.5, z-score
         and no state in the prompt for pi0.
 
@@ -85,7 +87,9 @@ class PolicyTransforms:
                 norm_stats["actions"].dim if robot_action_dim is None else robot_action_dim
             ),
             use_quantiles=config.pi05,
-            discrete_state_input=config.pi05 if discrete_state_input is None else discrete_state_input,
+            discrete_state_input=config.pi05
+            if discrete_state_input is None
+            else discrete_state_input,
             image_resolution=(config.vision.image_size, config.vision.image_size),
         )
 
@@ -94,6 +98,10 @@ class PolicyTransforms:
         for key in ("image", "state", "prompt"):
             if key not in raw:
                 raise ObservationError(f"raw observation has no {key!r} (it has {sorted(raw)})")
+        if not isinstance(raw["image"], Mapping):
+            raise ObservationError(
+                f"raw 'image' must map camera keys to frames, found {type(raw['image']).__name__}"
+            )
         state = np.asarray(raw["state"])
         if state.ndim != 1 or state.shape[0] > self.action_dim:
             raise ObservationError(
@@ -106,9 +114,13 @@ class PolicyTransforms:
         )
         return {
             "image": {
-                key: self._resize(key, image) for key, image in raw["image"].items() if key in self.image_keys
+                key: self._resize(key, image)
+                for key, image in raw["image"].items()
+                if key in self.image_keys
             },
-            "image_mask": {key: _mask(key, mask) for key, mask in raw.get("image_mask", {}).items()},
+            "image_mask": {
+                key: _mask(key, mask) for key, mask in raw.get("image_mask", {}).items()
+            },
             "state": pad_to_dim(state, self.action_dim).astype(np.float32),
             "tokenized_prompt": tokens,
             "tokenized_prompt_mask": token_mask,
@@ -134,7 +146,9 @@ class PolicyTransforms:
         for key in examples[0]["image"]:
             present = [e["image"].get(key) for e in examples]
             if any(image is None for image in present):
-                raise ObservationError(f"camera {key!r} is in some examples of the batch but not all")
+                raise ObservationError(
+                    f"camera {key!r} is in some examples of the batch but not all"
+                )
             if len({image.dtype for image in present}) != 1:
                 raise ObservationError(f"camera {key!r}: examples mix image dtypes")
             images[key] = np.stack(present)
@@ -157,14 +171,15 @@ class PolicyTransforms:
         )
 
     def actions_out(self, actions) -> np.ndarray:
-        """Model actions [..., H, action_dim] (normalised) -> robot actions [..., H, robot_action_dim].
+        """Model actions [..., H, action_dim] (normalised) -> robot [..., H, robot_action_dim].
 
         float64 numpy, as openpi's output transforms return them.
         """
         actions = np.asarray(actions, dtype=np.float64)
         if actions.shape[-1] != self.action_dim:
             raise ObservationError(
-                f"actions: expected last dim action_dim={self.action_dim}, found shape {list(actions.shape)}"
+                f"actions: expected last dim action_dim={self.action_dim}, "
+                f"found shape {list(actions.shape)}"
             )
         actions = unnormalize(actions, self.norm_stats["actions"], use_quantiles=self.use_quantiles)
         return actions[..., : self.robot_action_dim]
@@ -172,7 +187,9 @@ class PolicyTransforms:
     def actions_in(self, raw_actions) -> np.ndarray:
         """Training targets: raw action chunks [..., H, d] -> float32 [..., H, action_dim]."""
         raw_actions = np.asarray(raw_actions)
-        actions = normalize(raw_actions, self.norm_stats["actions"], use_quantiles=self.use_quantiles)
+        actions = normalize(
+            raw_actions, self.norm_stats["actions"], use_quantiles=self.use_quantiles
+        )
         return pad_to_dim(actions, self.action_dim).astype(np.float32)
 
 
@@ -189,7 +206,11 @@ def libero_inputs(raw: Mapping[str, Any]) -> dict[str, Any]:
             raise ObservationError(f"LIBERO observation has no {key!r} (it has {sorted(raw)})")
     base, wrist = (_hwc_uint8(raw[k], k) for k in ("observation/image", "observation/wrist_image"))
     return {
-        "image": {"base_0_rgb": base, "left_wrist_0_rgb": wrist, "right_wrist_0_rgb": np.zeros_like(base)},
+        "image": {
+            "base_0_rgb": base,
+            "left_wrist_0_rgb": wrist,
+            "right_wrist_0_rgb": np.zeros_like(base),
+        },
         "image_mask": {"base_0_rgb": True, "left_wrist_0_rgb": True, "right_wrist_0_rgb": False},
         "state": np.asarray(raw["observation/state"]),
         "prompt": raw["prompt"],
@@ -205,5 +226,7 @@ def _mask(key: str, mask) -> bool:
 def _hwc_uint8(image, key: str) -> np.ndarray:
     image = to_uint8(image)
     if image.ndim != 3 or 3 not in (image.shape[0], image.shape[-1]):
-        raise ObservationError(f"{key}: expected an [H, W, 3] or [3, H, W] image, found {list(image.shape)}")
+        raise ObservationError(
+            f"{key}: expected an [H, W, 3] or [3, H, W] image, found {list(image.shape)}"
+        )
     return image if image.shape[-1] == 3 else np.transpose(image, (1, 2, 0))

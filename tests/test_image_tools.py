@@ -26,7 +26,9 @@ def test_pil_resize_with_pad_is_pil_bilinear_and_batched():
     frames = rng.integers(0, 256, size=(2, 3, 121, 200, 3), dtype=np.uint8)
     out = resize_with_pad(frames, 224, 224)
     assert out.shape == (2, 3, 224, 224, 3)
-    expected = np.asarray(Image.fromarray(frames[1, 2]).resize((224, CONTENT), resample=Image.BILINEAR))
+    expected = np.asarray(
+        Image.fromarray(frames[1, 2]).resize((224, CONTENT), resample=Image.BILINEAR)
+    )
     np.testing.assert_array_equal(out[1, 2, TOP : TOP + CONTENT], expected)
 
 
@@ -34,7 +36,9 @@ def test_pil_resize_of_a_tall_frame_pads_left_and_right():
     frame = np.full((300, 100, 3), 9, dtype=np.uint8)
     out = resize_with_pad(frame, 224, 224)
     # 300 x 100 -> 224 x 74 (int(100 / (300 / 224)) = 74), 75 columns of padding on each side.
-    assert (out[:, :75] == 0).all() and (out[:, 75 + 74 :] == 0).all() and (out[:, 75:149] == 9).all()
+    assert (
+        (out[:, :75] == 0).all() and (out[:, 75 + 74 :] == 0).all() and (out[:, 75:149] == 9).all()
+    )
 
 
 def test_resize_is_identity_at_target_size():
@@ -79,7 +83,9 @@ def test_conversions():
 
 
 def test_bad_inputs_are_named():
-    with pytest.raises(ObservationError, match=r"uint8 images \[\.\.\., H, W, 3\], found float32 \(4, 4, 3\)"):
+    with pytest.raises(
+        ObservationError, match=r"uint8 images \[\.\.\., H, W, 3\], found float32 \(4, 4, 3\)"
+    ):
         resize_with_pad(np.zeros((4, 4, 3), np.float32), 224, 224)
     with pytest.raises(ObservationError, match="expects uint8 images, found float32"):
         normalize_image(np.zeros(3, np.float32))

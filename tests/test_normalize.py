@@ -46,12 +46,16 @@ def test_quantile_normalize_matches_openpi(stats, reference):
 
 
 def test_quantile_unnormalize_round_trip_and_passes_padding(stats, reference):
-    restored = unnormalize(reference["actions"].astype(np.float64), stats["actions"], use_quantiles=True)
+    restored = unnormalize(
+        reference["actions"].astype(np.float64), stats["actions"], use_quantiles=True
+    )
     assert restored.shape == (2, 10, 32)
     np.testing.assert_allclose(restored[..., :8], reference["raw_actions"], rtol=0, atol=1e-6)
     np.testing.assert_array_equal(restored[..., 8:], reference["actions"][..., 8:])
     marker = np.full((3, 32), 7.0)
-    np.testing.assert_array_equal(unnormalize(marker, stats["actions"], use_quantiles=True)[:, 8:], 7.0)
+    np.testing.assert_array_equal(
+        unnormalize(marker, stats["actions"], use_quantiles=True)[:, 8:], 7.0
+    )
 
 
 def test_zscore_normalize_and_unnormalize(stats, reference):
@@ -112,7 +116,9 @@ def test_missing_quantiles_when_quantiles_are_asked_for(tmp_path):
     loaded = load_norm_stats(tmp_path)
     with pytest.raises(NormStatsError, match=r"norm_stats\.json: state: missing 'q01'/'q99'"):
         normalize(np.zeros(2), loaded["state"], use_quantiles=True)
-    np.testing.assert_allclose(normalize(np.ones(2), loaded["state"], use_quantiles=False), 1 / (1 + 1e-6))
+    np.testing.assert_allclose(
+        normalize(np.ones(2), loaded["state"], use_quantiles=False), 1 / (1 + 1e-6)
+    )
 
 
 @pytest.mark.parametrize(

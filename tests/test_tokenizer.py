@@ -49,7 +49,9 @@ def test_prompt_without_state_is_bos_text_newline(tokenizer):
     with_newline = tokenizer.encode_text("pick up the red cube")
     n = int(mask.sum())
     assert ids[:n].tolist() == with_newline
-    assert with_newline[0] == 2 and with_newline[-1] == 4  # BOS, then the "\n" piece of the stand-in
+    assert (
+        with_newline[0] == 2 and with_newline[-1] == 4
+    )  # BOS, then the "\n" piece of the stand-in
     assert not mask[n:].any() and (ids[n:] == 0).all()
     assert mask[:n].all()
 

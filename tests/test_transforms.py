@@ -16,7 +16,9 @@ def stats(fixture_dir):
 
 @pytest.fixture(scope="module")
 def transforms(fixture_dir, stats) -> PolicyTransforms:
-    return PolicyTransforms.from_config(fixture_config(), stats, fixture_dir / "tokenizer" / "standin_spm.model")
+    return PolicyTransforms.from_config(
+        fixture_config(), stats, fixture_dir / "tokenizer" / "standin_spm.model"
+    )
 
 
 def raw_example(reference, i: int) -> dict:
@@ -30,7 +32,11 @@ def raw_example(reference, i: int) -> dict:
 
 def test_from_config_picks_openpi_choices(transforms, fixture_dir, stats):
     assert transforms.use_quantiles and transforms.discrete_state_input
-    assert (transforms.action_dim, transforms.robot_action_dim, transforms.tokenizer.max_len) == (32, 8, 48)
+    assert (transforms.action_dim, transforms.robot_action_dim, transforms.tokenizer.max_len) == (
+        32,
+        8,
+        48,
+    )
     pi0 = PolicyTransforms.from_config(
         fixture_config(pi05=False), stats, fixture_dir / "tokenizer" / "standin_spm.model"
     )
@@ -40,14 +46,20 @@ def test_from_config_picks_openpi_choices(transforms, fixture_dir, stats):
 def test_pipeline_reproduces_reference_inputs(transforms, reference):
     obs = transforms.observation([raw_example(reference, 0), raw_example(reference, 1)])
     np.testing.assert_array_equal(np.asarray(obs.tokenized_prompt), reference["tokenized_prompt"])
-    np.testing.assert_array_equal(np.asarray(obs.tokenized_prompt_mask), reference["tokenized_prompt_mask"])
+    np.testing.assert_array_equal(
+        np.asarray(obs.tokenized_prompt_mask), reference["tokenized_prompt_mask"]
+    )
     np.testing.assert_allclose(np.asarray(obs.state), reference["state"], rtol=0, atol=1e-6)
     for key in IMAGE_KEYS:
         np.testing.assert_array_equal(np.asarray(obs.images[key]), reference[f"image_{key}"])
-        np.testing.assert_array_equal(np.asarray(obs.image_masks[key]), reference[f"image_mask_{key}"])
+        np.testing.assert_array_equal(
+            np.asarray(obs.image_masks[key]), reference[f"image_mask_{key}"]
+        )
     single = transforms.observation(raw_example(reference, 1))
     assert single.batch_size == 1
-    np.testing.assert_array_equal(np.asarray(single.tokenized_prompt[0]), reference["tokenized_prompt"][1])
+    np.testing.assert_array_equal(
+        np.asarray(single.tokenized_prompt[0]), reference["tokenized_prompt"][1]
+    )
 
 
 def test_training_actions_and_output_round_trip(transforms, reference):
@@ -89,8 +101,10 @@ def test_pi05_libero_format_without_state(fixture_dir, stats, reference):
     np.testing.assert_array_equal(np.asarray(obs.tokenized_prompt[0]), ids)
     np.testing.assert_array_equal(np.asarray(obs.tokenized_prompt_mask[0]), mask)
     assert [bool(obs.image_masks[k][0]) for k in IMAGE_KEYS] == [True, True, False]
-    # 0.5 -> uint8 127 -> 127 / 255 * 2 - 1; the 256 x 256 frame is resized to 224 x 224 without bars.
-    np.testing.assert_allclose(np.asarray(obs.images["left_wrist_0_rgb"]), 127 / 255 * 2 - 1, atol=1e-6)
+    # 0.5 -> uint8 127 -> 127 / 255 * 2 - 1; 256 x 256 is resized to 224 x 224 without bars.
+    np.testing.assert_allclose(
+        np.asarray(obs.images["left_wrist_0_rgb"]), 127 / 255 * 2 - 1, atol=1e-6
+    )
     assert float(obs.images["right_wrist_0_rgb"].max()) == -1.0
     assert libero.actions_out(np.zeros((10, 32))).shape == (10, 7)
 
@@ -101,12 +115,16 @@ def test_errors_name_the_problem(transforms, reference):
     with pytest.raises(ObservationError, match="missing camera 'right_wrist_0_rgb'"):
         transforms.observation(raw)
     with pytest.raises(ObservationError, match="raw observation has no 'prompt'"):
-        transforms.observation({k: v for k, v in raw_example(reference, 0).items() if k != "prompt"})
+        transforms.observation(
+            {k: v for k, v in raw_example(reference, 0).items() if k != "prompt"}
+        )
     wide = raw_example(reference, 0) | {"state": np.zeros(40)}
     with pytest.raises(ObservationError, match=r"at most action_dim=32 dims, found shape \[40\]"):
         transforms.observation(wide)
     only_actions = PolicyTransforms(
-        norm_stats=NormStatsSet({"actions": transforms.norm_stats["actions"]}, source="robot/norm_stats.json"),
+        norm_stats=NormStatsSet(
+            {"actions": transforms.norm_stats["actions"]}, source="robot/norm_stats.json"
+        ),
         tokenizer=transforms.tokenizer,
         image_keys=IMAGE_KEYS,
         action_dim=32,
