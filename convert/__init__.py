@@ -1,0 +1,1 @@
+"""`ravel-convert`: weight conversion between openpi JAX checkpoints and PyTorch (openpi / LeRobot)."""
