@@ -99,7 +99,8 @@ class Pi0Config:
     """pi0 (`pi05=False`) or pi0.5 (`pi05=True`), as openpi's `Pi0Config` defines them.
 
     `dtype` is the activation dtype (openpi's `dtype`); parameters are created in float32 and
-    may be cast (openpi serves every leaf in bfloat16).
+    may be cast (openpi serves every leaf in bfloat16). `offset_conditioning` adds RAVEL's
+    temporal-offset encoder (`offset_mlp_in`, `offset_mlp_out`) to the action expert.
     """
 
     pi05: bool = True
@@ -112,6 +113,8 @@ class Pi0Config:
     max_token_len: int | None = None
     dtype: Literal["bfloat16", "float32"] = "bfloat16"
     image_keys: tuple[str, ...] = IMAGE_KEYS
+    # RAVEL: condition the action expert on the temporal offset delta (zero-initialised MLP).
+    offset_conditioning: bool = False
 
     def __post_init__(self):
         if self.max_token_len is None:

@@ -1,0 +1,326 @@
+"""Gemma with two experts sharing one attention: the VLM (expert 0) and the action expert (expert 1).
+
+Axis letters: B batch, T query length, S key length, N query heads, K kv heads, G = N / K query
+heads per kv head, H head dim, D model width (per expert), F MLP width, L layers.
+
+Each expert has its own weights (openpi names the action expert's with a `_1` suffix) and sees
+its own tokens; in every layer the q, k and v of both experts are concatenated along the sequence
+and attend together under one mask. Parameter names and stacked layouts are openpi's
+(`PaliGemma/llm/...`).
+
+Numerics follow openpi's `gemma.py`: RMSNorm variance in float32, eps 1e-6, multiplier
+(1 + scale); adaRMS (pi0.5's action expert) modulates with (scale, shift, gate) from a Dense of
+the conditioning, which may be one vector per sequence [B, C] or one per token [B, T, C]; RoPE
+(split halves, base 10000) in float32 before caching k; q scaled by H^-0.5 after RoPE; logits in
+float32, masked with -2.3819763e38, softmax in float32, probabilities cast back.
+
+The KV cache is `KVCache(k, v)`, each [L, B, S, K, H] in the activation dtype, k after RoPE.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from ravel_jax.config import GemmaConfig
+from ravel_jax.models.linear import Dense, lecun_normal, zeros
+from ravel_jax.models.scan import scan_layers
+
+Array = jax.Array
+RMS_EPS = 1e-6
+MASK_VALUE = -2.3819763e38
+ROPE_MAX_WAVELENGTH = 10_000
+
+
+class KVCache(NamedTuple):
+    """Prefix keys and values of every layer: k, v [L, B, S, K, H]; k is stored after RoPE."""
+
+    k: Array
+    v: Array
+
+
+def rms_normalize(x: Array) -> Array:
+    """x / sqrt(mean(x^2) + eps), computed in float32; returns float32."""
+    var = jnp.mean(jnp.square(x.astype(jnp.float32)), axis=-1, keepdims=True)
+    return x * jax.lax.reciprocal(jnp.sqrt(var + RMS_EPS))
+
+
+class RMSNorm(nnx.Module):
+    """Plain RMSNorm with multiplier (1 + scale); scale [*stack, D]. Returns (y, gate=None)."""
+
+    def __init__(self, width: int, stack: tuple[int, ...] = ()):
+        self.scale = nnx.Param(zeros((*stack, width)))
+
+    def __call__(self, x: Array, cond: Array | None = None) -> tuple[Array, None]:
+        if cond is not None:
+            raise ValueError("RMSNorm takes no conditioning; this expert was built without adaRMS")
+        return (rms_normalize(x) * (1 + self.scale[...])).astype(x.dtype), None
+
+
+class AdaRMSNorm(nnx.Module):
+    """Adaptive RMSNorm: (scale, shift, gate) = Dense_0(cond); y = n * (1 + scale) + shift.
+
+    `cond` is [B, C] (one vector per sequence, openpi's form) or [B, T, C] (one per token, the
+    rolling buffer's form). The modulation Dense runs in x's dtype; y is formed in float32 and
+    cast to x's dtype; the gate [B, 1 or T, D] multiplies the residual branch.
+    """
+
+    def __init__(self, width: int, cond_width: int, *, rngs: nnx.Rngs, stack: tuple[int, ...] = ()):
+        self.Dense_0 = Dense(cond_width, 3 * width, rngs=rngs, stack=stack, zero_init=True)
+
+    def __call__(self, x: Array, cond: Array | None) -> tuple[Array, Array]:
+        if cond is None:
+            raise ValueError("adaRMS needs a conditioning vector (the flow-time embedding)")
+        modulation = self.Dense_0(cond, dtype=x.dtype)
+        if modulation.ndim == 2:
+            modulation = modulation[:, None, :]
+        scale, shift, gate = jnp.split(modulation, 3, axis=-1)
+        y = rms_normalize(x) * (1 + scale) + shift
+        return y.astype(x.dtype), gate
+
+
+def make_norm(width: int, adaptive: bool, cond_width: int, rngs, stack=()):
+    return AdaRMSNorm(width, cond_width, rngs=rngs, stack=stack) if adaptive else RMSNorm(width, stack)
+
+
+class Einsum(nnx.Module):
+    """A weight `w` applied with a fixed einsum equation, cast to the input's dtype."""
+
+    def __init__(self, shape: tuple[int, ...], fan_in: int, *, rngs: nnx.Rngs):
+        self.w = nnx.Param(lecun_normal(rngs, shape, fan_in))
+
+    def __call__(self, equation: str, x: Array) -> Array:
+        return jnp.einsum(equation, x, self.w[...].astype(x.dtype))
+
+
+def apply_rope(x: Array, positions: Array) -> Array:
+    """Rotary embedding, split-halves form. x [B, T, N, H], positions [B, T] int."""
+    head_dim = x.shape[-1]
+    exponents = (2.0 / head_dim) * jnp.arange(head_dim // 2, dtype=jnp.float32)
+    timescale = ROPE_MAX_WAVELENGTH**exponents
+    # radians: [B, T, 1, H/2]
+    radians = (positions[..., None] / timescale)[..., None, :]
+    sin, cos = jnp.sin(radians), jnp.cos(radians)
+    x1, x2 = jnp.split(x, 2, axis=-1)
+    return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)
+
+
+class Attention(nnx.Module):
+    """The shared attention; `q_einsum`/`kv_einsum`/`attn_vec_einsum` per expert (`_1`: expert 1)."""
+
+    def __init__(self, configs: Sequence[GemmaConfig], *, rngs: nnx.Rngs):
+        for i, c in enumerate(configs):
+            suffix = "" if i == 0 else f"_{i}"
+            stack = (c.depth,)
+            q = Einsum((*stack, c.num_heads, c.width, c.head_dim), c.width, rngs=rngs)
+            kv = Einsum((*stack, 2, c.num_kv_heads, c.width, c.head_dim), c.width, rngs=rngs)
+            out = Einsum(
+                (*stack, c.num_heads, c.head_dim, c.width), c.num_heads * c.head_dim, rngs=rngs
+            )
+            setattr(self, f"q_einsum{suffix}", q)
+            setattr(self, f"kv_einsum{suffix}", kv)
+            setattr(self, f"attn_vec_einsum{suffix}", out)
+        self.num_experts = len(configs)
+        self.num_kv_heads = configs[0].num_kv_heads
+        self.head_dim = configs[0].head_dim
+
+    def _weights(self, i: int):
+        suffix = "" if i == 0 else f"_{i}"
+        return (
+            getattr(self, f"q_einsum{suffix}"),
+            getattr(self, f"kv_einsum{suffix}"),
+            getattr(self, f"attn_vec_einsum{suffix}"),
+        )
+
+    def __call__(
+        self,
+        xs: Sequence[Array | None],
+        positions: Array,
+        mask: Array,
+        cache: KVCache | None,
+    ) -> tuple[list[Array | None], KVCache]:
+        """xs[i]: [B, T_i, D_i] or None; positions [B, T]; mask [B, T, S] with S = cache + T.
+
+        Returns the per-expert outputs and this call's own k, v [B, T, K, H] (before the cache is
+        prepended), which is what a prefill stores.
+        """
+        qs, ks, vs = [], [], []
+        for i, x in enumerate(xs):
+            if x is None:
+                continue
+            q_einsum, kv_einsum, _ = self._weights(i)
+            qs.append(q_einsum("BTD,NDH->BTNH", x))
+            k, v = kv_einsum("BSD,CKDH->CBSKH", x)
+            ks.append(k)
+            vs.append(v)
+        # q: [B, T, N, H]; k, v: [B, T, K, H]
+        q = apply_rope(jnp.concatenate(qs, axis=1), positions)
+        q = q * jnp.asarray(self.head_dim**-0.5, q.dtype)
+        k = apply_rope(jnp.concatenate(ks, axis=1), positions)
+        v = jnp.concatenate(vs, axis=1)
+        new_kv = KVCache(k, v)
+        if cache is not None:
+            k = jnp.concatenate([cache.k.astype(k.dtype), k], axis=1)
+            v = jnp.concatenate([cache.v.astype(v.dtype), v], axis=1)
+
+        b, t, n, h = q.shape
+        q = q.reshape(b, t, self.num_kv_heads, n // self.num_kv_heads, h)
+        # logits, probs: [B, K, G, T, S]
+        logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
+        if mask.shape != (b, t, k.shape[1]):
+            raise ValueError(f"attention mask: expected {(b, t, k.shape[1])}, found {mask.shape}")
+        logits = jnp.where(mask[:, None, None, :, :], logits, MASK_VALUE)
+        probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype)
+        encoded = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, h)
+
+        outs: list[Array | None] = []
+        start = 0
+        for i, x in enumerate(xs):
+            if x is None:
+                outs.append(None)
+                continue
+            _, _, attn_vec_einsum = self._weights(i)
+            end = start + x.shape[1]
+            outs.append(attn_vec_einsum("BTNH,NHD->BTD", encoded[:, start:end]))
+            start = end
+        return outs, new_kv
+
+
+class FeedForward(nnx.Module):
+    """GeGLU MLP: gelu_tanh(x W[0]) * (x W[1]) then `linear`; gating_einsum [2, D, F]."""
+
+    def __init__(self, config: GemmaConfig, *, rngs: nnx.Rngs):
+        stack = (config.depth,)
+        self.gating_einsum = nnx.Param(
+            lecun_normal(rngs, (*stack, 2, config.width, config.mlp_dim), config.width)
+        )
+        self.linear = nnx.Param(lecun_normal(rngs, (*stack, config.mlp_dim, config.width), config.mlp_dim))
+
+    def __call__(self, x: Array) -> Array:
+        w = self.gating_einsum[...].astype(x.dtype)
+        gate = jax.nn.gelu(jnp.dot(x, w[0]), approximate=True)
+        return jnp.dot(gate * jnp.dot(x, w[1]), self.linear[...].astype(x.dtype))
+
+
+def gated_residual(x: Array, y: Array, gate: Array | None) -> Array:
+    return x + y if gate is None else x + y * gate
+
+
+class Layers(nnx.Module):
+    """All L decoder layers of both experts, parameters stacked on axis 0 (openpi's `layers`)."""
+
+    def __init__(self, configs: Sequence[GemmaConfig], adarms: Sequence[bool], *, rngs: nnx.Rngs):
+        self.attn = Attention(configs, rngs=rngs)
+        for i, (c, adaptive) in enumerate(zip(configs, adarms)):
+            suffix = "" if i == 0 else f"_{i}"
+            stack = (c.depth,)
+            setattr(self, f"pre_attention_norm{suffix}", make_norm(c.width, adaptive, c.width, rngs, stack))
+            setattr(self, f"pre_ffw_norm{suffix}", make_norm(c.width, adaptive, c.width, rngs, stack))
+            setattr(self, f"mlp{suffix}", FeedForward(c, rngs=rngs))
+        self.num_experts = len(configs)
+
+    def _part(self, name: str, i: int):
+        return getattr(self, name if i == 0 else f"{name}_{i}")
+
+    def __call__(self, xs, positions, mask, conds, cache: KVCache | None):
+        """One layer (called on a slice by `scan_layers`). Returns (new xs, this layer's k, v)."""
+        normed, gates = [], []
+        for i, x in enumerate(xs):
+            if x is None:
+                normed.append(None)
+                gates.append(None)
+                continue
+            y, gate = self._part("pre_attention_norm", i)(x, conds[i])
+            normed.append(y)
+            gates.append(gate)
+        attn_outs, kv = self.attn(normed, positions, mask, cache)
+        out = []
+        for i, x in enumerate(xs):
+            if x is None:
+                out.append(None)
+                continue
+            x = gated_residual(x, attn_outs[i], gates[i])
+            y, gate = self._part("pre_ffw_norm", i)(x, conds[i])
+            out.append(gated_residual(x, self._part("mlp", i)(y), gate))
+        return out, kv
+
+
+class Embedder(nnx.Module):
+    """Token embedding of expert 0, `input_embedding` [V, D]; multiplied by sqrt(D)."""
+
+    def __init__(self, vocab_size: int, width: int, *, rngs: nnx.Rngs):
+        self.input_embedding = nnx.Param(jax.random.normal(rngs.params(), (vocab_size, width)))
+
+    def __call__(self, tokens: Array, dtype) -> Array:
+        # tokens: [B, T] -> [B, T, D]
+        table = self.input_embedding[...]
+        x = table[tokens]
+        # openpi casts sqrt(D) to the table's dtype before multiplying (45.25 for D=2048 in bf16).
+        x = x * jnp.asarray(np.sqrt(table.shape[1]), table.dtype)
+        return x.astype(dtype)
+
+
+class Gemma(nnx.Module):
+    """The two-expert Gemma (openpi's `PaliGemma/llm`)."""
+
+    def __init__(
+        self,
+        configs: Sequence[GemmaConfig],
+        vocab_size: int,
+        adarms: Sequence[bool],
+        *,
+        rngs: nnx.Rngs,
+        dtype,
+    ):
+        self.embedder = Embedder(vocab_size, configs[0].width, rngs=rngs)
+        self.layers = Layers(configs, adarms, rngs=rngs)
+        for i, (c, adaptive) in enumerate(zip(configs, adarms)):
+            suffix = "" if i == 0 else f"_{i}"
+            setattr(self, f"final_norm{suffix}", make_norm(c.width, adaptive, c.width, rngs))
+        self.dtype = dtype
+
+    def embed(self, tokens: Array) -> Array:
+        return self.embedder(tokens, self.dtype)
+
+    def __call__(
+        self,
+        xs: Sequence[Array | None],
+        positions: Array,
+        mask: Array,
+        conds: Sequence[Array | None] | None = None,
+        cache: KVCache | None = None,
+        *,
+        remat: bool = False,
+    ) -> tuple[list[Array | None], KVCache]:
+        """Runs the layers over each expert's tokens and final-norms the outputs.
+
+        Args:
+          xs: per expert, embedded tokens [B, T_i, D_i] or None (expert absent from this call).
+          positions: [B, T] RoPE positions of the concatenated tokens (T = sum T_i).
+          mask: [B, T, S] which keys each query may attend; S = cache length + T.
+          conds: per expert, the adaRMS conditioning [B, C] or [B, T_i, C], or None.
+          cache: the prefix KVCache to attend to, or None.
+
+        Returns:
+          (outputs, kv): final-normed outputs per expert (None where absent) and the KVCache of
+          this call's own tokens, [L, B, T, K, H].
+        """
+        conds = list(conds) if conds is not None else [None] * len(xs)
+        xs = [None if x is None else x.astype(self.dtype) for x in xs]
+
+        def body(layer, carry, layer_cache):
+            return layer(carry, positions, mask, conds, layer_cache)
+
+        xs, kv = scan_layers(self.layers, body, xs, cache, remat=remat)
+        outs = []
+        for i, x in enumerate(xs):
+            if x is None:
+                outs.append(None)
+                continue
+            norm = getattr(self, "final_norm" if i == 0 else f"final_norm_{i}")
+            outs.append(norm(x, conds[i])[0])
+        return outs, kv

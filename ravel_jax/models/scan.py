@@ -1,0 +1,43 @@
+"""Run a stack of identical layers, stored with a leading layer axis, as one `lax.scan`.
+
+openpi stores every per-layer parameter stacked along axis 0 (18 Gemma layers, 27 SigLIP blocks)
+and runs them with a scan; a scan also reproduces its bf16 numbers bit for bit where an unrolled
+loop does not. A layer module here holds the stacked parameters; `scan_layers` splits it into its
+graph and state, scans over the state's leading axis and merges one slice back into a module for
+each step, so the layer's `__call__` sees the parameters of one layer.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+from flax import nnx
+
+
+def scan_layers(
+    layer_stack: nnx.Module,
+    body: Callable[[nnx.Module, Any, Any], tuple[Any, Any]],
+    carry: Any,
+    xs: Any = None,
+    *,
+    remat: bool = False,
+) -> tuple[Any, Any]:
+    """`lax.scan` of `body(layer, carry, x) -> (carry, y)` over the layers of `layer_stack`.
+
+    Args:
+      layer_stack: a module whose every parameter has the layer axis first.
+      body: runs one layer; gets that layer as a module with unstacked parameters.
+      carry: the scan carry (e.g. the residual streams).
+      xs: per-layer inputs with the layer axis first (e.g. one layer's KV cache), or None.
+      remat: rematerialise each layer in the backward pass (saves activation memory in training).
+    """
+    graphdef, state = nnx.split(layer_stack)
+
+    def step(carry, inputs):
+        layer_state, x = inputs
+        return body(nnx.merge(graphdef, layer_state), carry, x)
+
+    if remat:
+        step = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable)
+    return jax.lax.scan(step, carry, (state, xs))

@@ -1,0 +1,172 @@
+"""SigLIP ViT image tower as openpi runs it: learned position embedding, no pooling, a head Dense.
+
+Axis letters: B batch, P patches (tokens), W tower width, N heads, H head dim, F MLP width,
+D LLM width. Parameter names and layouts are openpi's (`PaliGemma/img/...`), so the state tree of
+`Siglip` is the checkpoint's subtree unchanged.
+
+Numerics (openpi's `siglip.py` through flax): the patch conv and the position embedding run in
+float32; the blocks and the head run in the activation dtype; LayerNorm statistics are float32
+with the fast variance E[x^2] - E[x]^2 clipped at zero; attention scales q by 1/sqrt(H) in the
+activation dtype and takes the softmax in the activation dtype.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from ravel_jax.config import SiglipConfig
+from ravel_jax.models.linear import Dense, compute_dtype, lecun_normal, zeros
+from ravel_jax.models.scan import scan_layers
+
+Array = jax.Array
+LAYER_NORM_EPS = 1e-6
+
+
+class LayerNorm(nnx.Module):
+    """flax LayerNorm semantics: f32 statistics, output in the promoted dtype of x and params."""
+
+    def __init__(self, width: int, stack: tuple[int, ...] = ()):
+        self.scale = nnx.Param(jnp.ones((*stack, width), jnp.float32))
+        self.bias = nnx.Param(zeros((*stack, width)))
+
+    def __call__(self, x: Array) -> Array:
+        scale, bias = self.scale[...], self.bias[...]
+        x32 = x.astype(jnp.float32)
+        mean = jnp.mean(x32, axis=-1, keepdims=True)
+        mean_sq = jnp.mean(jnp.square(x32), axis=-1, keepdims=True)
+        var = jnp.maximum(mean_sq - jnp.square(mean), 0.0)
+        mul = jax.lax.rsqrt(var + LAYER_NORM_EPS) * scale
+        y = (x32 - mean) * mul + bias
+        return y.astype(jnp.result_type(x, scale, bias))
+
+
+class HeadsDense(nnx.Module):
+    """Dense to heads: kernel [W, N, H], bias [N, H] (flax DenseGeneral, features=(N, H))."""
+
+    def __init__(self, width: int, num_heads: int, head_dim: int, *, rngs, stack, dtype):
+        self.kernel = nnx.Param(lecun_normal(rngs, (*stack, width, num_heads, head_dim), width))
+        self.bias = nnx.Param(zeros((*stack, num_heads, head_dim)))
+        self.dtype = dtype
+
+    def __call__(self, x: Array) -> Array:
+        # x: [B, P, W] -> [B, P, N, H]
+        dtype = compute_dtype(self.dtype)
+        kernel = self.kernel[...].astype(dtype)
+        return jnp.einsum("BPW,WNH->BPNH", x.astype(dtype), kernel) + self.bias[...].astype(dtype)
+
+
+class HeadsOut(nnx.Module):
+    """Dense from heads back to width: kernel [N, H, W], bias [W]."""
+
+    def __init__(self, width: int, num_heads: int, head_dim: int, *, rngs, stack, dtype):
+        fan_in = num_heads * head_dim
+        self.kernel = nnx.Param(lecun_normal(rngs, (*stack, num_heads, head_dim, width), fan_in))
+        self.bias = nnx.Param(zeros((*stack, width)))
+        self.dtype = dtype
+
+    def __call__(self, x: Array) -> Array:
+        dtype = compute_dtype(self.dtype)
+        kernel = self.kernel[...].astype(dtype)
+        return jnp.einsum("BPNH,NHW->BPW", x.astype(dtype), kernel) + self.bias[...].astype(dtype)
+
+
+class MultiHeadDotProductAttention(nnx.Module):
+    def __init__(self, config: SiglipConfig, *, rngs, stack, dtype):
+        args = (config.width, config.num_heads, config.head_dim)
+        self.query = HeadsDense(*args, rngs=rngs, stack=stack, dtype=dtype)
+        self.key = HeadsDense(*args, rngs=rngs, stack=stack, dtype=dtype)
+        self.value = HeadsDense(*args, rngs=rngs, stack=stack, dtype=dtype)
+        self.out = HeadsOut(*args, rngs=rngs, stack=stack, dtype=dtype)
+        self.head_dim = config.head_dim
+        self.dtype = dtype
+
+    def __call__(self, x: Array) -> Array:
+        # q, k, v: [B, P, N, H]
+        q, k, v = self.query(x), self.key(x), self.value(x)
+        q = q / jnp.sqrt(self.head_dim).astype(q.dtype)
+        # logits, probs: [B, N, P, P]
+        logits = jnp.einsum("BQNH,BKNH->BNQK", q, k)
+        probs = jax.nn.softmax(logits, axis=-1)
+        encoded = jnp.einsum("BNQK,BKNH->BQNH", probs, v)
+        return self.out(encoded)
+
+
+class MlpBlock(nnx.Module):
+    def __init__(self, config: SiglipConfig, *, rngs, stack, dtype):
+        self.Dense_0 = Dense(config.width, config.mlp_dim, rngs=rngs, stack=stack, dtype=dtype)
+        self.Dense_1 = Dense(config.mlp_dim, config.width, rngs=rngs, stack=stack, dtype=dtype)
+
+    def __call__(self, x: Array) -> Array:
+        return self.Dense_1(jax.nn.gelu(self.Dense_0(x), approximate=True))
+
+
+class EncoderBlock(nnx.Module):
+    """Pre-LN ViT block; parameters stacked over `depth` blocks (run by `scan_layers`)."""
+
+    def __init__(self, config: SiglipConfig, *, rngs, dtype):
+        stack = (config.depth,)
+        self.LayerNorm_0 = LayerNorm(config.width, stack)
+        self.MultiHeadDotProductAttention_0 = MultiHeadDotProductAttention(
+            config, rngs=rngs, stack=stack, dtype=dtype
+        )
+        self.LayerNorm_1 = LayerNorm(config.width, stack)
+        self.MlpBlock_0 = MlpBlock(config, rngs=rngs, stack=stack, dtype=dtype)
+
+    def __call__(self, x: Array) -> Array:
+        x = x + self.MultiHeadDotProductAttention_0(self.LayerNorm_0(x))
+        return x + self.MlpBlock_0(self.LayerNorm_1(x))
+
+
+class Transformer(nnx.Module):
+    def __init__(self, config: SiglipConfig, *, rngs, dtype):
+        self.encoderblock = EncoderBlock(config, rngs=rngs, dtype=dtype)
+        self.encoder_norm = LayerNorm(config.width)
+
+    def __call__(self, x: Array) -> Array:
+        x, _ = scan_layers(self.encoderblock, lambda block, x, _: (block(x), None), x)
+        return self.encoder_norm(x)
+
+
+class PatchEmbedding(nnx.Module):
+    """Patch conv, kernel [p, p, 3, W] (HWIO), stride p, VALID; computed in float32."""
+
+    def __init__(self, config: SiglipConfig, *, rngs):
+        p = config.patch_size
+        self.kernel = nnx.Param(lecun_normal(rngs, (p, p, 3, config.width), p * p * 3))
+        self.bias = nnx.Param(zeros((config.width,)))
+        self.patch_size = p
+
+    def __call__(self, images: Array) -> Array:
+        # images: [B, 224, 224, 3] -> [B, 16, 16, W]
+        p = self.patch_size
+        out = jax.lax.conv_general_dilated(
+            images.astype(jnp.float32),
+            self.kernel[...].astype(jnp.float32),
+            window_strides=(p, p),
+            padding="VALID",
+            dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        )
+        return out + self.bias[...].astype(jnp.float32)
+
+
+class Siglip(nnx.Module):
+    """images [B, 224, 224, 3] in [-1, 1] -> tokens [B, P, D] (P = 256 at 224 / patch 14)."""
+
+    def __init__(self, config: SiglipConfig, out_width: int, *, rngs: nnx.Rngs, dtype):
+        self.embedding = PatchEmbedding(config, rngs=rngs)
+        self.pos_embedding = nnx.Param(
+            jax.random.normal(rngs.params(), (1, config.num_patches, config.width)) / config.width**0.5
+        )
+        self.Transformer = Transformer(config, rngs=rngs, dtype=dtype)
+        self.head = Dense(config.width, out_width, rngs=rngs, dtype=dtype, zero_init=True)
+        self.dtype = dtype
+
+    def __call__(self, images: Array) -> Array:
+        x = self.embedding(images)
+        b, h, w, c = x.shape
+        # x: [B, P, W]
+        x = x.reshape(b, h * w, c) + self.pos_embedding[...].astype(jnp.float32)
+        x = self.Transformer(x.astype(self.dtype))
+        return self.head(x)
