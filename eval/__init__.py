@@ -1,0 +1,1 @@
+"""Evaluation programs: sampling, demonstration generation, sweeps."""

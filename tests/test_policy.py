@@ -1,0 +1,88 @@
+"""The public API end to end: checkpoint dir + raw observation dicts -> openpi's actions."""
+
+import numpy as np
+import pytest
+
+import ravel_jax
+from ravel_jax.errors import CheckpointError, ObservationError
+
+
+@pytest.fixture(scope="module")
+def policy_f32(fixture_dir):
+    return ravel_jax.load_policy(
+        fixture_dir / "checkpoint",
+        tokenizer=fixture_dir / "tokenizer" / "standin_spm.model",
+        dtype="float32",
+        action_horizon=10,
+        max_token_len=48,
+    )
+
+
+def raw_examples(reference, config):
+    return [
+        {
+            "image": {k: reference[f"image_{k}"][i] for k in config.image_keys},
+            "image_mask": {k: bool(reference[f"image_mask_{k}"][i]) for k in config.image_keys},
+            "state": reference["raw_state"][i],
+            "prompt": str(reference["prompt"][i]),
+        }
+        for i in range(2)
+    ]
+
+
+def test_raw_dicts_give_openpis_actions(policy_f32, reference):
+    config = policy_f32.model.config
+    result = policy_f32.infer(raw_examples(reference, config), noise=reference["sample_noise"])
+    expected = policy_f32.transforms.actions_out(reference["f32_actions_10steps"])
+    assert result["actions"].shape == (2, 10, 8)
+    # Unnormalising scales by (q99 - q01) / 2, so compare at that scale.
+    scale = np.max((policy_f32.transforms.norm_stats["actions"].q99 - policy_f32.transforms.norm_stats["actions"].q01) / 2)
+    np.testing.assert_allclose(result["actions"], expected, rtol=0, atol=1e-4 * scale)
+    assert result["policy_timing"]["infer_ms"] > 0
+
+
+def test_single_example_is_unbatched(policy_f32, reference):
+    raw = raw_examples(reference, policy_f32.model.config)[0]
+    result = policy_f32.infer(raw, noise=reference["sample_noise"][0])
+    assert result["actions"].shape == (10, 8)
+
+
+def test_missing_camera_is_named(policy_f32, reference):
+    raw = raw_examples(reference, policy_f32.model.config)[0]
+    del raw["image"]["left_wrist_0_rgb"]
+    with pytest.raises(ObservationError, match="left_wrist_0_rgb"):
+        policy_f32.infer(raw)
+
+
+def test_wrong_image_shape_is_named(policy_f32, reference):
+    raw = raw_examples(reference, policy_f32.model.config)[0]
+    raw["image"]["base_0_rgb"] = np.zeros((224, 224), np.uint8)
+    with pytest.raises(ObservationError, match=r"base_0_rgb.*\[224, 224\]"):
+        policy_f32.infer(raw)
+
+
+def test_wrong_noise_shape(policy_f32, reference):
+    raw = raw_examples(reference, policy_f32.model.config)[0]
+    with pytest.raises(ObservationError, match="noise: expected"):
+        policy_f32.infer(raw, noise=np.zeros((5, 32)))
+
+
+def test_unknown_asset_id(fixture_dir):
+    with pytest.raises(CheckpointError, match="no asset 'libero'"):
+        ravel_jax.load_policy(
+            fixture_dir / "checkpoint",
+            tokenizer=fixture_dir / "tokenizer" / "standin_spm.model",
+            asset_id="libero",
+        )
+
+
+def test_missing_params_dir(tmp_path, fixture_dir):
+    with pytest.raises(CheckpointError, match="no params/"):
+        ravel_jax.load_policy(tmp_path, tokenizer=fixture_dir / "tokenizer" / "standin_spm.model")
+
+
+def test_bundled_checkpoint_is_the_fixture(fixture_dir):
+    bundled = ravel_jax.bundled_checkpoint()
+    for name in ("params/manifest.ocdbt", "assets/fixture_droid_like/norm_stats.json"):
+        assert (bundled / name).read_bytes() == (fixture_dir / "checkpoint" / name).read_bytes()
+    assert (bundled / "tokenizer.model").read_bytes() == (fixture_dir / "tokenizer" / "standin_spm.model").read_bytes()
