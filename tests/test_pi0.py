@@ -42,7 +42,7 @@ def model_outputs(model, obs, reference):
     def run(model):
         prefix_tokens, _, _ = model.embed_prefix(obs)
         context, prefix_out = model.encode_prefix(obs)
-        suffix_tokens, _, _, cond = model.embed_suffix(obs, x_t, t)
+        suffix_tokens, _, _, cond = model.embed_suffix(obs.state, x_t, t)
         return {
             "prefix_tokens": prefix_tokens,
             "prefix_out": prefix_out,
@@ -50,7 +50,7 @@ def model_outputs(model, obs, reference):
             "kv_cache_v": context.kv_cache.v,
             "suffix_tokens": suffix_tokens,
             "adarms_cond": cond,
-            "v_t_cached": model.velocity(context, obs, x_t, t),
+            "v_t_cached": model.velocity(context, obs.state, x_t, t),
             "v_t_joint": model.velocity_joint(obs, x_t, t),
             "loss": model.compute_loss(jax.random.key(4000), obs, actions),
             "loss_recomputed": model.loss_at(
@@ -63,9 +63,11 @@ def model_outputs(model, obs, reference):
     return {k: np.asarray(v, np.float32) for k, v in run(model).items()}
 
 
-@pytest.fixture(scope="module", params=["checkpoint", "checkpoint_pure_dict"])
-def params_f32(request, fixture_dir):
-    return read_params(fixture_dir / request.param / "params", progress=False)
+@pytest.fixture(scope="module")
+def params_f32(fixture_dir):
+    """The fixture's training-form checkpoint; tests/test_checkpoints_openpi.py shows that the
+    pure-dict form reads to a bitwise-identical tree."""
+    return read_params(fixture_dir / "checkpoint" / "params", progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +141,7 @@ def test_per_token_time_equals_per_sample_time(params_f32, reference):
     @nnx.jit
     def both(model):
         context = model.prefill(obs)
-        return model.velocity(context, obs, x_t, t), model.velocity(context, obs, x_t, per_token)
+        return model.velocity(context, obs.state, x_t, t), model.velocity(context, obs.state, x_t, per_token)
 
     v_sample, v_token = both(model)
     np.testing.assert_array_equal(np.asarray(v_sample), np.asarray(v_token))
@@ -204,3 +206,30 @@ def test_pi0_checkpoint_into_pi05_model_is_refused(params_f32):
     config = fixture_config(dtype="float32", pi05=False)
     with pytest.raises(CheckpointError, match="pi0"):
         model_from_params(config, params_f32)
+
+
+def test_pi0_kind_runs_and_state_token_matters():
+    """pi0: a state token in its own attention block; its outputs depend on the state."""
+    config = fixture_config(dtype="float32", pi05=False, vision=fixture_config().vision)
+    model = config.create(nnx.Rngs(1))
+    obs = Observation.zeros(config, 2)
+    noise = jax.random.normal(jax.random.key(0), (2, config.action_horizon, config.action_dim))
+
+    @nnx.jit
+    def run(model, state):
+        context = model.prefill(obs)
+        t = jnp.full((2,), 0.7)
+        per_token = jnp.full((2, config.action_horizon), 0.7)
+        return (
+            model.velocity(context, state, noise, t),
+            model.velocity(context, state, noise, per_token),
+            model.denoise(context, state, noise, num_steps=3),
+        )
+
+    v_sample, v_token, actions = run(model, obs.state)
+    v_moved, _, _ = run(model, obs.state + 1.0)
+    assert actions.shape == (2, config.action_horizon, config.action_dim)
+    np.testing.assert_array_equal(np.asarray(v_sample), np.asarray(v_token))
+    assert float(jnp.max(jnp.abs(v_moved - v_sample))) > 1e-3
+    loss = nnx.jit(lambda m: m.compute_loss(jax.random.key(0), obs, noise))(model)
+    assert loss.shape == (2, config.action_horizon) and bool(jnp.all(jnp.isfinite(loss)))

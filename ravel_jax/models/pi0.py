@@ -124,11 +124,13 @@ class Pi0(nnx.Module):
         return self.offset_mlp_out(jax.nn.swish(self.offset_mlp_in(emb)))
 
     def embed_suffix(
-        self, obs, x_t: Array, time: Array, offset: Array | None = None
+        self, state: Array | None, x_t: Array, time: Array, offset: Array | None = None
     ) -> tuple[Array, Array, Array, Array | None]:
         """Action tokens (and pi0's state token) with their flow-time conditioning.
 
         Args:
+          state: [B, A] normalised robot state, read only by pi0 (its state token); pi0.5 takes
+            the state through the prompt and ignores this (None is fine).
           x_t: [B, H, A] noisy actions at `time`.
           time: [B] (one time per sample) or [B, H] (one per action token), openpi's clock.
           offset: RAVEL's normalised temporal offset delta, [B] or [B, H]; needs
@@ -147,7 +149,8 @@ class Pi0(nnx.Module):
         if config.pi05:
             cond = jax.nn.swish(self.time_mlp_out(jax.nn.swish(self.time_mlp_in(time_emb))))
             if offset is not None:
-                cond = cond + self.offset_embedding(offset)
+                offset_emb = self.offset_embedding(offset)
+                cond = cond + (offset_emb[:, None, :] if offset_emb.ndim < cond.ndim else offset_emb)
             tokens = action_tokens
             ar_mask = jnp.arange(horizon) == 0
         else:
@@ -158,7 +161,9 @@ class Pi0(nnx.Module):
                 offset_emb = self.offset_embedding(offset)
                 hidden = hidden + (offset_emb[:, None, :] if offset_emb.ndim == 2 else offset_emb)
             action_time_tokens = self.action_time_mlp_out(jax.nn.swish(hidden))
-            state_token = self.state_proj(obs.state)[:, None, :]
+            if state is None:
+                raise ValueError("pi0 needs the robot state for its state token")
+            state_token = self.state_proj(state)[:, None, :]
             tokens = jnp.concatenate([state_token, action_time_tokens], axis=1)
             cond = None
             ar_mask = jnp.arange(horizon + 1) <= 1
@@ -168,16 +173,16 @@ class Pi0(nnx.Module):
     def velocity(
         self,
         context: PrefixContext,
-        obs,
+        state: Array | None,
         x_t: Array,
         time: Array,
         offset: Array | None = None,
     ) -> Array:
         """One action-expert pass against a cached prefix: v_t [B, H, A] (openpi's clock).
 
-        `obs` is read only for pi0's state token (pi0.5 ignores it and may take None).
+        `state` [B, A] is read only for pi0's state token (pi0.5 may take None).
         """
-        tokens, suffix_mask, suffix_ar, cond = self.embed_suffix(obs, x_t, time, offset)
+        tokens, suffix_mask, suffix_ar, cond = self.embed_suffix(state, x_t, time, offset)
         prefix_mask = context.prefix_mask
         batch, t = suffix_mask.shape
         prefix_part = jnp.broadcast_to(prefix_mask[:, None, :], (batch, t, prefix_mask.shape[1]))
@@ -197,7 +202,7 @@ class Pi0(nnx.Module):
     ) -> Array:
         """v_t [B, H, A] from one joint prefix + suffix forward (the training path)."""
         prefix_tokens, prefix_mask, prefix_ar = self.embed_prefix(obs)
-        suffix_tokens, suffix_mask, suffix_ar, cond = self.embed_suffix(obs, x_t, time, offset)
+        suffix_tokens, suffix_mask, suffix_ar, cond = self.embed_suffix(obs.state, x_t, time, offset)
         input_mask = jnp.concatenate([prefix_mask, suffix_mask], axis=1)
         ar_mask = jnp.concatenate([prefix_ar, suffix_ar], axis=0)
         mask = make_attn_mask(input_mask, ar_mask)
@@ -239,16 +244,21 @@ class Pi0(nnx.Module):
         shape = (batch, self.config.action_horizon, self.config.action_dim)
         if noise is None:
             noise = jax.random.normal(rng, shape)
-        return self.denoise(context, obs, noise, num_steps=num_steps)
+        return self.denoise(context, obs.state, noise, num_steps=num_steps)
 
-    def denoise(self, context: PrefixContext, obs, noise: Array, *, num_steps: int = 10) -> Array:
-        """Euler integration from `noise` [B, H, A] at t = 1 to t = 0 against a cached prefix."""
+    def denoise(
+        self, context: PrefixContext, state: Array | None, noise: Array, *, num_steps: int = 10
+    ) -> Array:
+        """Euler integration from `noise` [B, H, A] at t = 1 to t = 0 against a cached prefix.
+
+        `state` [B, A] as in `velocity`.
+        """
         dt = -1.0 / num_steps
         times = jnp.asarray(flow.euler_times(num_steps))
         batch = noise.shape[0]
 
         def step(x_t, t):
-            v_t = self.velocity(context, obs, x_t, jnp.broadcast_to(t, (batch,)))
+            v_t = self.velocity(context, state, x_t, jnp.broadcast_to(t, (batch,)))
             return x_t + dt * v_t, None
 
         x_0, _ = jax.lax.scan(step, noise, times)
