@@ -14,8 +14,9 @@ import orbax.checkpoint as ocp
 import pytest
 
 from ravel_jax.checkpoints import openpi
-from ravel_jax.config import Pi0Config, fixture_config
+from ravel_jax.config import GemmaConfig, Pi0Config, SiglipConfig, fixture_config
 from ravel_jax.errors import CheckpointError, CheckpointMismatchError, NormStatsError
+from ravel_jax.models.pi0 import param_shapes
 from ravel_jax.normalize import load_norm_stats
 
 ASSET_ID = "fixture_droid_like"
@@ -158,6 +159,12 @@ def test_read_places_leaves_on_the_given_sharding(fixture_dir):
     read = openpi.read_params(fixture_dir / "checkpoint" / "params", None, single, progress=False)
     flat = openpi.flatten(read)
     assert {leaf.sharding for leaf in flat.values()} == {single}
+    per_path = {path: single for path in flat if path != Q_EINSUM}
+    with pytest.raises(ValueError, match=f"^no sharding given for {Q_EINSUM}$"):
+        openpi.read_params(fixture_dir / "checkpoint" / "params", None, per_path)
+    per_path[Q_EINSUM] = single
+    read = openpi.read_params(fixture_dir / "checkpoint" / "params", None, openpi.unflatten(per_path))
+    assert {leaf.sharding for leaf in jax.tree.leaves(read)} == {single}
     with pytest.raises(ValueError, match="sharding applies to restore_type=jax.Array only"):
         openpi.read_params(fixture_dir / "checkpoint" / "params", None, single, np.ndarray)
 
@@ -243,6 +250,33 @@ def test_infer_config_recognises_pi0(params):
     both = {**openpi.flatten(params), "state_proj/kernel": np.zeros((32, 64), np.float32)}
     with pytest.raises(CheckpointError, match="cannot tell pi0 from pi0.5: found both"):
         openpi.model_kind(both)
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        fixture_config(pi05=False, max_token_len=48, action_horizon=50),
+        fixture_config(offset_conditioning=True, max_token_len=200, action_horizon=50),
+        fixture_config(pi05=False, offset_conditioning=True, max_token_len=48, action_horizon=50),
+        Pi0Config(
+            vlm=GemmaConfig(96, depth=2, mlp_dim=192, num_heads=4, num_kv_heads=2, head_dim=24),
+            expert=GemmaConfig(48, depth=2, mlp_dim=64, num_heads=4, num_kv_heads=2, head_dim=24),
+            vision=SiglipConfig(width=32, depth=1, mlp_dim=64, num_heads=2, patch_size=16),
+            vocab_size=512,
+            action_dim=7,
+        ),
+    ],
+    ids=["pi0", "pi05-offset", "pi0-offset", "custom"],
+)
+def test_infer_config_inverts_the_models_parameter_tree(config):
+    assert openpi.infer_config(param_shapes(config)) == config
+
+
+def test_infer_config_rejects_inconsistent_sizes(listing):
+    shallow_expert = {**listing, "PaliGemma/llm/layers/attn/q_einsum_1/w": ((3, 8, 64, 16), None)}
+    message = "inconsistent sizes in the parameter tree: the VLM and the action expert must share"
+    with pytest.raises(CheckpointMismatchError, match=message):
+        openpi.infer_config(shallow_expert)
 
 
 def test_infer_config_overrides_must_agree_with_the_weights(listing):
@@ -331,6 +365,18 @@ def test_write_read_round_trip_is_bitwise(tmp_path, params, params_bf16, dtype):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["host_params", "params"]
 
 
+def test_write_splits_large_leaves_into_bounded_chunks(tmp_path, params, monkeypatch):
+    monkeypatch.setattr(openpi, "WRITE_CHUNK_BYTES", 4096)
+    dest = openpi.write_params(tmp_path / "params", params)
+    stored = openpi.flatten(ocp.PyTreeCheckpointHandler().metadata(dest).tree["params"])
+    embedding = stored["PaliGemma/llm/embedder/input_embedding"]
+    assert embedding.shape == (1024, 64)
+    for path, leaf in stored.items():
+        chunk = leaf.storage.chunk_shape
+        assert int(np.prod(chunk)) * leaf.dtype.itemsize <= 4096, (path, chunk)
+    assert_bitwise_equal(openpi.read_params(dest, progress=False), params)
+
+
 def test_written_checkpoint_has_the_layout_openpi_restores(tmp_path, fixture_dir, params, listing):
     _, _, norm_stats = openpi.read_checkpoint(fixture_dir / "checkpoint")
     source = fixture_dir / "checkpoint" / "assets" / ASSET_ID / "norm_stats.json"
@@ -415,6 +461,20 @@ def test_other_model_kind_on_disk(tmp_path, params):
         openpi.read_checkpoint(tmp_path / "ckpt", pi05=True)
     assert openpi.read_checkpoint(tmp_path / "ckpt")[0].pi05 is False
     assert openpi.param_metadata(pi0_dir)["state_proj/kernel"] == ((32, 64), np.dtype("float32"))
+
+
+def test_read_checkpoint_checks_shapes_before_reading(tmp_path, params, monkeypatch):
+    vec = "PaliGemma/llm/layers/attn/attn_vec_einsum/w"
+    flat = {**openpi.flatten(params), vec: np.zeros((4, 8, 16, 32), np.float32)}
+    openpi.write_checkpoint(tmp_path / "ckpt", openpi.unflatten(flat), {})
+
+    def no_reading(*args, **kwargs):
+        raise AssertionError("weights were read before the shape check")
+
+    monkeypatch.setattr(openpi, "iter_params", no_reading)
+    with pytest.raises(CheckpointMismatchError) as raised:
+        openpi.read_checkpoint(tmp_path / "ckpt")
+    assert str(raised.value) == f"{vec}: expected (4, 8, 16, 64), found (4, 8, 16, 32)"
 
 
 def test_existing_destination_is_kept_unless_overwrite(tmp_path, params, params_bf16):

@@ -18,13 +18,14 @@ Two stored forms exist and both are read:
   * a pure dict saved with `ocp.PyTreeCheckpointer().save` has no such level.
 As openpi's `restore_params` does, the trailing `value` level is removed when every stored path
 ends in it. `write_params` writes the pure-dict form: openpi's `restore_params` reads both forms
-(the fixture's `restored_pure_dict_*` outputs were made that way), it is the form of the released
-`gs://openpi-assets` checkpoints, and it needs no knowledge of nnx internals.
+(the fixture's `restored_pure_dict_*` outputs were made that way; our written checkpoints were
+also restored, bit for bit, with openpi's restore logic under its pinned orbax 0.11.13), and it
+needs no knowledge of nnx internals.
 
 Leaves are restored one at a time, straight into the requested dtype and sharding through orbax
-restore arguments (tensorstore casts while reading), so loading a full-size checkpoint holds at
-most one leaf in transit besides the arrays already returned. A read error names the parameter
-and the directory.
+restore arguments (tensorstore casts while reading), so beyond the arrays already returned a
+read holds only the leaf in transit (its decoded chunks and, for `jax.Array`, one host buffer),
+never a second copy of the weights. A read error names the parameter and the directory.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ from tqdm import tqdm
 
 from ravel_jax.config import GemmaConfig, Pi0Config, SiglipConfig
 from ravel_jax.errors import CheckpointError, CheckpointMismatchError, NormStatsError
+from ravel_jax.models.pi0 import param_shapes
 from ravel_jax.normalize import NORM_STATS_FILENAME, load_norm_stats, save_norm_stats
 
 PARAMS_KEY = "params"
@@ -55,10 +57,16 @@ NNX_VALUE_KEY = "value"
 # max_token_len: 200 for pi0.5, 48 for pi0 (Pi0Config chooses it when left as None).
 NON_WEIGHT_FIELDS = ("action_horizon", "max_token_len", "dtype", "image_keys")
 
+# Largest zarr chunk `write_params` writes. Reading decodes one chunk at a time into the output,
+# so chunking bounds what a read holds beyond the arrays it returns; openpi reads any chunking.
+WRITE_CHUNK_BYTES = 64 * 2**20
+
 # Paths whose presence tells the model kind (openpi-spec section 3).
 _PI05_MARKERS = ("time_mlp_in/kernel", "PaliGemma/llm/final_norm_1/Dense_0/kernel")
 _PI0_MARKERS = ("state_proj/kernel", "action_time_mlp_in/kernel")
 _KIND_NAMES = {True: "pi0.5", False: "pi0"}
+# Present when the checkpoint carries RAVEL's temporal-offset encoder.
+OFFSET_MARKER = "offset_mlp_in/kernel"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -170,8 +178,6 @@ def _restore_args(restore_type, dtype, sharding, name):
     if restore_type is np.ndarray:
         return ocp.RestoreArgs(restore_type=np.ndarray, dtype=dtype)
     if isinstance(sharding, Mapping):
-        if name not in sharding:
-            raise ValueError(f"{name}: no entry in the sharding tree")
         sharding = sharding[name]
     return ocp.ArrayRestoreArgs(restore_type=jax.Array, dtype=dtype, sharding=sharding)
 
@@ -211,6 +217,10 @@ def iter_params(
         if unknown:
             raise CheckpointMismatchError(f"{path}: no stored parameter {', '.join(unknown)}")
         leaves = {name: leaves[name] for name in sorted(paths)}
+    if isinstance(sharding, Mapping):
+        unplaced = sorted(set(leaves) - set(sharding))
+        if unplaced:
+            raise ValueError(f"no sharding given for {', '.join(unplaced)}")
     handler = ocp.PyTreeCheckpointHandler()
     for name, (keys, leaf) in leaves.items():
         args = _restore_args(restore_type, dtype, sharding, name)
@@ -278,12 +288,17 @@ def read_checkpoint(ckpt_dir, dtype=None, **overrides):
     Returns (config, params, norm_stats_by_asset_id): the `Pi0Config` inferred from the weights
     (`overrides` as `infer_config`), the nested pure-dict params as `jax.Array` in `dtype`
     (None: as stored; openpi serves `jnp.bfloat16`), and {asset_id: `load_norm_stats(file)`}.
+    The stored tree is checked against the model the config builds (`check_params`, no extra
+    leaves allowed) before any weight is read. `ravel_jax.models.pi0.model_from_params(config,
+    params)` then gives the model.
     """
     ckpt_dir = pathlib.Path(ckpt_dir)
     params_dir = ckpt_dir / PARAMS_KEY
     if not params_dir.is_dir():
         raise CheckpointError(f"{ckpt_dir}: no {PARAMS_KEY}/ directory (not an openpi checkpoint)")
-    config = infer_config(params_dir, **overrides)
+    metadata = param_metadata(params_dir)
+    config = infer_config(metadata, **overrides)
+    check_params(metadata, param_shapes(config))
     norm_stats = {asset: load_norm_stats(file) for asset, file in list_assets(ckpt_dir).items()}
     return config, read_params(params_dir, dtype), norm_stats
 
@@ -376,7 +391,8 @@ def infer_config(tree_or_dir, **overrides) -> Pi0Config:
 
     The kind comes from marker paths (pi0.5: `time_mlp_in`, adaRMS `Dense_0`; pi0: `state_proj`,
     `action_time_mlp_in`); widths, depths, MLP sizes, heads, KV heads and head_dim of both Gemma
-    experts, the SigLIP sizes, the vocabulary and action_dim come from shapes. The weights do not
+    experts, the SigLIP sizes, the vocabulary and action_dim come from shapes;
+    `offset_conditioning` from the presence of RAVEL's `offset_mlp_in`. The weights do not
     fix `action_horizon`, `max_token_len`, `dtype` or `image_keys`: pass them as overrides, else
     openpi's defaults apply (horizon 50; token length 200 for pi0.5, 48 for pi0; bfloat16).
     An override of a field the weights do fix must agree with them: `pi05` that disagrees raises
@@ -386,14 +402,20 @@ def infer_config(tree_or_dir, **overrides) -> Pi0Config:
     pi05 = _kind(shapes)
     vocab_size = _shape(shapes, "PaliGemma/llm/embedder/input_embedding", 2)[0]
     action_dim = _shape(shapes, "action_in_proj/kernel", 2)[0]
-    inferred = dict(
-        pi05=pi05,
-        vlm=_gemma(shapes, ""),
-        expert=_gemma(shapes, "_1"),
-        vision=_siglip(shapes),
-        vocab_size=vocab_size,
-        action_dim=action_dim,
-    )
+    try:
+        inferred = dict(
+            pi05=pi05,
+            vlm=_gemma(shapes, ""),
+            expert=_gemma(shapes, "_1"),
+            vision=_siglip(shapes),
+            vocab_size=vocab_size,
+            action_dim=action_dim,
+            offset_conditioning=OFFSET_MARKER in shapes,
+        )
+        config = Pi0Config(**inferred)
+    except ValueError as error:  # the config's own consistency checks
+        message = f"inconsistent sizes in the parameter tree: {error}"
+        raise CheckpointMismatchError(message) from error
     for field, value in overrides.items():
         if field in NON_WEIGHT_FIELDS:
             continue
@@ -405,8 +427,7 @@ def infer_config(tree_or_dir, **overrides) -> Pi0Config:
             raise CheckpointMismatchError(
                 f"{field}: asked for {value}, the checkpoint's weights give {inferred[field]}"
             )
-    given = {field: overrides[field] for field in NON_WEIGHT_FIELDS if field in overrides}
-    return Pi0Config(**inferred, **given)
+    return config.replace(**{f: overrides[f] for f in NON_WEIGHT_FIELDS if f in overrides})
 
 
 def check_params(tree, expected, allow_extra: bool = False) -> None:
@@ -488,7 +509,9 @@ def _staged_write(dest, overwrite: bool, fill) -> pathlib.Path:
 def _save_params(params_dir: pathlib.Path, flat: Mapping[str, Any]) -> None:
     checkpointer = ocp.Checkpointer(ocp.PyTreeCheckpointHandler(use_ocdbt=True, use_zarr3=False))
     tree = {PARAMS_KEY: unflatten(flat)}
-    checkpointer.save(epath.Path(params_dir), args=ocp.args.PyTreeSave(tree))
+    chunking = {path: ocp.SaveArgs(chunk_byte_size=WRITE_CHUNK_BYTES) for path in flat}
+    save_args = {PARAMS_KEY: unflatten(chunking)}
+    checkpointer.save(epath.Path(params_dir), args=ocp.args.PyTreeSave(tree, save_args=save_args))
 
 
 def write_params(params_dir, tree: Mapping, overwrite: bool = False) -> pathlib.Path:
@@ -497,9 +520,10 @@ def write_params(params_dir, tree: Mapping, overwrite: bool = False) -> pathlib.
     The result is an orbax PyTree checkpoint (OCDBT, zarr v2) holding {"params": tree}, without a
     `value` level: the form `ocp.PyTreeCheckpointer().save` gives, which openpi's
     `restore_params` reads. Leaves are written in their own dtype (cast before if needed), as
-    given (`jax.Array` or numpy, bfloat16 included). The checkpoint is built in a temporary
-    sibling directory and renamed into place when complete; an existing `params_dir` is an
-    error unless `overwrite`.
+    given (`jax.Array` or numpy, bfloat16 included), in zarr chunks of at most
+    `WRITE_CHUNK_BYTES` (openpi's writer uses one chunk per array; both read the same). The
+    checkpoint is built in a temporary sibling directory and renamed into place when complete;
+    an existing `params_dir` is an error unless `overwrite`.
     """
     flat = _checked_leaves(tree)
     return _staged_write(params_dir, overwrite, lambda staged: _save_params(staged, flat))
