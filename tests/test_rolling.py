@@ -1,0 +1,210 @@
+"""The rolling buffer: cold start, steady state, Euler equivalence, offsets, relative mode, tracing."""
+
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from ravel_jax import flow
+from ravel_jax.config import fixture_config
+from ravel_jax.models.pi0 import PrefixContext
+from ravel_jax.observation import Observation
+from ravel_jax.rolling import (
+    RollingConfig,
+    RollingPolicy,
+    init_rolling_state,
+    rebase,
+    rolling_update,
+    temporal_offset,
+)
+
+A = 4
+
+
+class FieldModel:
+    """A stand-in action expert with a known, per-token velocity field v(x, t)."""
+
+    def __init__(self):
+        self.calls = []
+
+    @staticmethod
+    def field(x, t):
+        return np.sin(3.0 * x) + 0.5 * t[..., None] - 0.2
+
+    def velocity(self, context, state, x_t, time, offset=None):
+        self.calls.append(np.asarray(time))
+        return jnp.sin(3.0 * x_t) + 0.5 * time[..., None] - 0.2
+
+
+def run_buffer(config, steps, state_fn=lambda step: jnp.zeros((1, A)), model=None):
+    model = model or FieldModel()
+    state = init_rolling_state(jax.random.key(0), 1, config, A, state_fn(0))
+    initial = np.asarray(state.x)
+    released, counts, fresh = [], [], [initial[0]]
+    for step in range(steps):
+        counts.append(int(state.updates[0, 0]) + 1)
+        actions, state = rolling_update(model, config, state, None, state_fn(step), None)
+        released.append(np.asarray(actions[0]))
+        fresh.append(np.asarray(state.x[0, -1]))
+    return released, counts, fresh, state, model
+
+
+def test_cold_start_ramp_and_steady_state_update_counts():
+    config = RollingConfig(num_slots=5, actions_per_slot=2)
+    _, counts, _, state, _ = run_buffer(config, 9)
+    assert counts == [1, 2, 3, 4, 5, 5, 5, 5, 5]
+    np.testing.assert_array_equal(np.asarray(state.updates[0]), [4, 3, 2, 1, 0])
+
+
+def test_slot_profile_is_the_papers_mapped_to_openpi_time():
+    """Slot k sits at tau_k = 1 - k/K, i.e. openpi t_k = k/K, and moves to t_{k-1}."""
+    config = RollingConfig(num_slots=4)
+    _, _, _, state, model = run_buffer(config, 3)
+    tau = 1.0 - np.arange(1, 5) / 4
+    np.testing.assert_allclose(np.asarray(state.time[0]), flow.paper_tau_to_t(tau), rtol=0, atol=0)
+    np.testing.assert_array_equal(model.calls[0][0], np.ones(4))  # cold start: all noise
+    np.testing.assert_array_equal(model.calls[2][0], config.steady_times())
+
+
+def test_buffer_equals_explicit_per_slot_euler_integration():
+    """Each action, integrated alone with the times it visits, lands where the buffer releases it."""
+    k, h = 4, 2
+    config = RollingConfig(num_slots=k, actions_per_slot=h)
+    released, _, fresh, _, _ = run_buffer(config, 10)
+    targets = config.slot_targets()
+    for step, actions in enumerate(released):
+        # The action released at `step` entered as slot `step` (cold start) or at slot K later.
+        entered = 0 if step < k else step - k + 1
+        x = (fresh[0][step] if step < k else fresh[entered]).astype(np.float64)
+        t = 1.0
+        slot = step if step < k else k - 1
+        for landing in targets[: slot + 1][::-1]:
+            x = x + (landing - t) * FieldModel.field(x, np.full(h, t))
+            t = landing
+        np.testing.assert_allclose(actions, x, rtol=0, atol=2e-6)
+
+
+def test_relative_mode_with_still_state_equals_absolute_mode_bitwise():
+    still = lambda step: jnp.full((1, A), 0.37)
+    absolute = run_buffer(RollingConfig(num_slots=3), 7, still)[0]
+    relative = run_buffer(RollingConfig(num_slots=3, relative_dims=(True, True, False)), 7, still)[0]
+    for a, b in zip(absolute, relative):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_rebase_keeps_absolute_clean_target_and_noise():
+    """x = t eps + (1 - t)(a_abs - s): rebasing from s_old to s_new changes only the s term."""
+    rng = np.random.default_rng(0)
+    eps, a_abs = rng.normal(size=(1, 3, 1, A)), rng.normal(size=(1, 3, 1, A))
+    t = np.array([[1 / 3, 2 / 3, 1.0]])
+    s_old, s_new = rng.normal(size=(1, A)), rng.normal(size=(1, A))
+    mask = np.array([1.0, 1.0, 0.0, 0.0])
+    def noisy(s):
+        rel = a_abs - (mask * s)[:, None, None, :]
+        return t[..., None, None] * eps + (1 - t[..., None, None]) * rel
+    moved = rebase(jnp.asarray(noisy(s_old)), jnp.asarray(t), jnp.asarray(mask), jnp.asarray(s_old), jnp.asarray(s_new))
+    np.testing.assert_allclose(np.asarray(moved), noisy(s_new), rtol=0, atol=1e-6)
+
+
+def test_temporal_offset():
+    np.testing.assert_allclose(np.asarray(temporal_offset(jnp.arange(3), 10, 0.05)), [0.05, 0.15, 0.25])
+
+
+# -- with the tiny pi0.5 --------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def models():
+    """The fixture-size pi0.5 (random weights) and the same weights with an offset encoder."""
+    base_config = fixture_config(dtype="float32")
+    offset_config = base_config.replace(offset_conditioning=True)
+    offset_model = offset_config.create(nnx.Rngs(3))
+    params = nnx.to_pure_dict(nnx.state(offset_model, nnx.Param))
+    base_params = {k: v for k, v in params.items() if not k.startswith("offset_")}
+    base_model = nnx.eval_shape(lambda: base_config.create(nnx.Rngs(0)))
+    state = nnx.state(base_model, nnx.Param)
+    nnx.replace_by_pure_dict(state, base_params)
+    nnx.update(base_model, state)
+    return base_model, offset_model
+
+
+def random_observation(config, seed):
+    obs = Observation.zeros(config, 1)
+    keys = jax.random.split(jax.random.key(seed), len(config.image_keys) + 1)
+    images = {
+        k: jax.random.uniform(r, v.shape, minval=-1, maxval=1)
+        for (k, v), r in zip(obs.images.items(), keys)
+    }
+    tokens = jax.random.randint(keys[-1], obs.tokenized_prompt.shape, 0, config.vocab_size)
+    return Observation(images, obs.image_masks, obs.state, tokens, obs.tokenized_prompt_mask)
+
+
+def test_offset_encoder_at_init_changes_nothing_bitwise(models):
+    base, with_offset = models
+    config = base.config
+    obs = random_observation(config, 1)
+    x = jax.random.normal(jax.random.key(2), (1, config.action_horizon, config.action_dim))
+    t = jnp.linspace(0.1, 1.0, config.action_horizon)[None]
+
+    @nnx.jit
+    def velocities(base, with_offset):
+        context = base.prefill(obs)
+        return (
+            base.velocity(context, None, x, t),
+            with_offset.velocity(context, None, x, t, jnp.array([0.3])),
+        )
+
+    v_base, v_offset = velocities(base, with_offset)
+    np.testing.assert_array_equal(np.asarray(v_base), np.asarray(v_offset))
+
+
+def test_rolling_step_traces_once_over_100_steps(models):
+    _, model = models
+    config = model.config
+    policy = RollingPolicy(model, RollingConfig(num_slots=5, actions_per_slot=2))
+    state = policy.init_state(jax.random.key(0), 1)
+    contexts = [policy.encode_context(policy.params, random_observation(config, s)) for s in range(3)]
+    for step in range(100):
+        context = contexts[(step // 7) % 3]
+        delta = temporal_offset(jnp.array([step % 7]), 5, 0.1)
+        robot_state = jnp.full((1, config.action_dim), step * 0.01)
+        actions, state = policy.rolling_step(policy.params, state, context, delta, robot_state)
+    assert actions.shape == (1, 2, config.action_dim)
+    assert policy.rolling_step._cache_size() == 1
+    assert policy.encode_context._cache_size() == 1
+    np.testing.assert_array_equal(np.asarray(state.updates[0]), [4, 3, 2, 1, 0])
+
+
+def test_synchronous_chunk_is_k_rolling_steps_with_offsets_0_to_k_minus_1(models):
+    _, model = models
+    policy = RollingPolicy(model, RollingConfig(num_slots=5, actions_per_slot=2))
+    obs = random_observation(model.config, 4)
+    chunk, after = policy.synchronous_chunk(policy.params, policy.init_state(jax.random.key(1), 1), obs, 0.0)
+    assert chunk.shape == (1, 5, 2, model.config.action_dim)
+
+    state = policy.init_state(jax.random.key(1), 1)
+    context = policy.encode_context(policy.params, obs)
+    for p in range(5):
+        actions, state = policy.rolling_step(policy.params, state, context, temporal_offset(jnp.array([p]), 5), obs.state)
+        np.testing.assert_allclose(np.asarray(chunk[:, p]), np.asarray(actions), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(after.x), np.asarray(state.x), rtol=0, atol=1e-5)
+
+
+def test_full_denoise_baseline_is_k_euler_steps(models):
+    base, _ = models
+    policy = RollingPolicy(base, RollingConfig(num_slots=10))
+    obs = random_observation(base.config, 5)
+    noise = jax.random.normal(jax.random.key(6), (1, 10, base.config.action_dim))
+    expected = nnx.jit(lambda m: m.sample_actions(None, obs, num_steps=10, noise=noise))(base)
+    np.testing.assert_allclose(
+        np.asarray(policy.full_denoise_chunk(policy.params, obs, noise)), np.asarray(expected), rtol=0, atol=1e-6
+    )
+
+
+def test_horizon_mismatch_is_refused(models):
+    base, _ = models
+    with pytest.raises(ValueError, match="must equal the model's action_horizon = 10"):
+        RollingPolicy(base, RollingConfig(num_slots=4, actions_per_slot=2))
