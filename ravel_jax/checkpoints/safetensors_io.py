@@ -191,12 +191,7 @@ class SafetensorsWriter:
 
     def write(self, name: str, array: np.ndarray) -> None:
         """Stores tensor `name`; its dtype and shape must be the declared ones."""
-        offset, dtype, shape = self._claim(name)
-        if array.dtype != dtype or tuple(array.shape) != shape:
-            raise CheckpointMismatchError(
-                f"{self.path}: tensor {name!r}: declared {shape} {dtype}, "
-                f"got {tuple(array.shape)} {array.dtype}"
-            )
+        offset, _, _ = self._claim(name, array)
         self._file.seek(self._data_start + offset)
         self._file.write(memoryview(np.ascontiguousarray(array).reshape(-1).view(np.uint8)))
 
@@ -211,14 +206,21 @@ class SafetensorsWriter:
             self._file.write(chunk[:step])
             nbytes -= step
 
-    def _claim(self, name: str) -> tuple[int, np.dtype, tuple[int, ...]]:
-        """Marks `name` as written and returns its (offset, dtype, shape)."""
+    def _claim(self, name: str, array: np.ndarray | None = None) -> tuple[int, np.dtype, tuple[int, ...]]:
+        """Checks `name` (and `array` against its declaration), marks it written, returns its
+        (offset, dtype, shape)."""
         if name not in self._layout:
             raise CheckpointError(f"{self.path}: tensor {name!r} was not declared")
         if name in self._written:
             raise CheckpointError(f"{self.path}: tensor {name!r} written twice")
+        offset, dtype, shape = self._layout[name]
+        if array is not None and (array.dtype != dtype or tuple(array.shape) != shape):
+            raise CheckpointMismatchError(
+                f"{self.path}: tensor {name!r}: declared {shape} {dtype}, "
+                f"got {tuple(array.shape)} {array.dtype}"
+            )
         self._written.add(name)
-        return self._layout[name]
+        return offset, dtype, shape
 
     def close(self) -> None:
         """Flushes the file; raises if a declared tensor was never written."""
