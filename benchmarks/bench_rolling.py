@@ -112,6 +112,7 @@ def main(argv=None) -> None:
     parser.add_argument("--label", default="baseline", help="names this run's variant (flags)")
     parser.add_argument("--results", help="Markdown file to append the table to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
+    parser.add_argument("--rows", help="comma-separated subset of rows to measure (default: all)")
     args = parser.parse_args(argv)
 
     rolling_config = RollingConfig(args.slots, args.actions_per_slot)
@@ -180,46 +181,54 @@ def main(argv=None) -> None:
         chunk.block_until_ready()
 
     block = jax.block_until_ready
-    rows = {
-        "encode_context": (
+    measurements = {
+        "encode_context": lambda: (
             timed(lambda: block(policy.encode_context(params, obs)), args.prefill_repeats),
             cost(policy.encode_context, params, obs),
         ),
-        "siglip_x3": (
+        "siglip_x3": lambda: (
             timed(lambda: block(siglip_x3(params, obs)), args.prefill_repeats),
             cost(siglip_x3, params, obs),
         ),
-        "llm_prefill": (
+        "llm_prefill": lambda: (
             timed(lambda: block(llm_prefill(params, prefix_tokens, prefix_mask)), args.prefill_repeats),
             cost(llm_prefill, params, prefix_tokens, prefix_mask),
         ),
-        "rolling_step": (
+        "rolling_step": lambda: (
             timed(step, args.repeats),
             cost(policy.rolling_step, params, holder["state"], context, delta, obs.state),
         ),
-        "denoise_10": (
+        "denoise_10": lambda: (
             timed(lambda: block(denoise_10(params, context, obs.state, noise)), args.prefill_repeats),
             cost(denoise_10, params, context, obs.state, noise),
         ),
-        "sync_full_10": (
+        "sync_full_10": lambda: (
             timed(lambda: block(policy.full_denoise_chunk(params, obs, noise)), args.prefill_repeats),
             cost(policy.full_denoise_chunk, params, obs, noise),
         ),
-        "sync_rolling_10": (timed(sync_rolling, args.prefill_repeats), None),
-        "first_action_rolling": (timed(first_action_rolling, args.prefill_repeats), None),
+        "sync_rolling_10": lambda: (timed(sync_rolling, args.prefill_repeats), None),
+        "first_action_rolling": lambda: (timed(first_action_rolling, args.prefill_repeats), None),
     }
-    rows["first_action_full"] = (rows["sync_full_10"][0], rows["sync_full_10"][1])
+    wanted = args.rows.split(",") if args.rows else list(measurements) + ["first_action_full"]
+    unknown = set(wanted) - set(measurements) - {"first_action_full"}
+    if unknown:
+        raise SystemExit(f"--rows: unknown {sorted(unknown)}; known: {sorted(measurements)}")
+    if "first_action_full" in wanted and "sync_full_10" not in wanted:
+        wanted.append("sync_full_10")
+    rows = {name: measurements[name]() for name in wanted if name in measurements}
+    if "first_action_full" in wanted:
+        rows["first_action_full"] = rows["sync_full_10"]
 
     card = card_name()
     commit = os.environ.get("RAVEL_COMMIT", "unknown")
     date = datetime.date.today().isoformat()
-    base = statistics.median(rows["sync_full_10"][0])
+    base = statistics.median(rows["sync_full_10"][0]) if "sync_full_10" in rows else None
     header = (
         f"\n### Rolling inference latency, pi0.5 size, bf16 ({args.label})\n\n"
         f"{card}, {date}, commit {commit}; batch 1, 3 cameras, {args.text_tokens} text tokens, "
         f"K={args.slots}, h={args.actions_per_slot}, jax {jax.__version__}. Ratio: median over "
         f"sync_full_10 (the full-denoising baseline, measured in the same run). Roofline: XLA cost "
-        f"analysis at {PEAK_FLOPS / 1e12:.0f} TFLOP/s and {PEAK_BYTES / 1e12:.1f} TB/s.\n\n"
+        f"analysis at {PEAK_FLOPS / 1e12:.0f} TFLOP/s and {PEAK_BYTES / 1e12:.1f} TB/s (XLA counts a loop body once, so scanned layers under-count).\n\n"
         "| what | median ms | P95 ms | max ms | ratio | GFLOP | MB accessed | roofline ms |\n"
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
     )
@@ -233,7 +242,9 @@ def main(argv=None) -> None:
             roof = max(gflop * 1e9 / PEAK_FLOPS, mb * 1e6 / PEAK_BYTES) * 1e3
             extra = f"{gflop:.1f} | {mb:.0f} | {roof:.3f} |"
         lines.append(
-            f"| {name} | {median:.3f} | {p95:.3f} | {worst:.3f} | {median / base:.3f} | {extra}"
+            f"| {name} | {median:.3f} | {p95:.3f} | {worst:.3f} | "
+            f"{median / base:.3f} | {extra}" if base else
+            f"| {name} | {median:.3f} | {p95:.3f} | {worst:.3f} | | {extra}"
         )
     table = header + "\n".join(lines) + "\n"
     print(table)

@@ -1,0 +1,112 @@
+"""Where a rolling step's time goes: a JAX profiler trace of N steps, summarised from its GPU events.
+
+Runs `rolling_step` at pi0.5 size (as benchmarks/bench_rolling.py builds it) under
+`jax.profiler.trace`, reads the Perfetto JSON it writes, and prints per step: wall time, GPU busy
+time (the union of kernel intervals), the number of kernels, and the kernels that take the most
+time. Busy time well below wall time means launch gaps (host-bound); many kernels with small
+durations mean launch-latency-bound; a few long GEMMs mean bandwidth-bound.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import statistics
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from bench_rolling import random_observation, random_params
+from ravel_jax.config import Pi0Config
+from ravel_jax.rolling import RollingConfig, RollingPolicy, temporal_offset
+
+
+def gpu_kernel_events(trace_dir: str) -> list[dict]:
+    """Complete events on GPU stream threads of the Perfetto trace under `trace_dir`."""
+    (path,) = glob.glob(f"{trace_dir}/**/perfetto_trace.json.gz", recursive=True)
+    with gzip.open(path) as f:
+        trace = json.load(f)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    gpu_pids = {
+        e["pid"]
+        for e in events
+        if e.get("ph") == "M" and e.get("name") == "process_name" and "GPU" in e["args"]["name"]
+    }
+    stream_tids = {
+        (e["pid"], e["tid"])
+        for e in events
+        if e.get("ph") == "M"
+        and e.get("name") == "thread_name"
+        and e["pid"] in gpu_pids
+        and "Stream" in e["args"]["name"]
+    }
+    return [e for e in events if e.get("ph") == "X" and (e["pid"], e["tid"]) in stream_tids]
+
+
+def busy_time_us(events: list[dict]) -> float:
+    """Length of the union of [ts, ts + dur) over the events, microseconds."""
+    total, end = 0.0, float("-inf")
+    for start, stop in sorted((e["ts"], e["ts"] + e["dur"]) for e in events):
+        if start > end:
+            total += stop - start
+            end = stop
+        elif stop > end:
+            total += stop - end
+            end = stop
+    return total
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--top", type=int, default=12)
+    parser.add_argument("--unroll", action="store_true", help="run the layers unrolled")
+    args = parser.parse_args(argv)
+
+    layout = {"unroll_layers": True} if args.unroll else {}
+    config = Pi0Config(pi05=True, action_horizon=10, offset_conditioning=True, **layout)
+    graphdef, params = random_params(config, seed=0)
+    policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1))
+    obs = random_observation(config, 1)
+    context = jax.block_until_ready(policy.encode_context(policy.params, obs))
+    delta = temporal_offset(jnp.array([3]), 10)
+    state = policy.init_state(jax.random.key(0), 1)
+    for _ in range(10):
+        actions, state = policy.rolling_step(policy.params, state, context, delta, obs.state)
+    actions.block_until_ready()
+
+    trace_dir = tempfile.mkdtemp()
+    walls = []
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        for _ in range(args.steps):
+            start = time.perf_counter()
+            actions, state = policy.rolling_step(policy.params, state, context, delta, obs.state)
+            actions.block_until_ready()
+            walls.append((time.perf_counter() - start) * 1e3)
+    events = gpu_kernel_events(trace_dir)
+    by_name = collections.defaultdict(lambda: [0, 0.0])
+    for e in events:
+        by_name[e["name"]][0] += 1
+        by_name[e["name"]][1] += e["dur"]
+    steps = args.steps
+    print(f"\n### Rolling-step profile ({'unrolled' if args.unroll else 'scanned'} layers)\n")
+    print(f"{jax.devices()[0].device_kind}; {steps} steps under jax.profiler.trace\n")
+    print("| per step | value |\n| --- | ---: |")
+    print(f"| wall ms (median) | {statistics.median(walls):.3f} |")
+    print(f"| GPU busy ms | {busy_time_us(events) / steps / 1e3:.3f} |")
+    print(f"| kernels | {len(events) / steps:.0f} |")
+    print(f"| mean kernel us | {sum(e['dur'] for e in events) / max(len(events), 1):.2f} |\n")
+    print("| kernel | per step | us per step |\n| --- | ---: | ---: |")
+    top = sorted(by_name.items(), key=lambda kv: -kv[1][1])[: args.top]
+    for name, (count, dur) in top:
+        print(f"| {name[:80]} | {count / steps:.1f} | {dur / steps:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
