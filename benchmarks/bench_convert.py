@@ -42,7 +42,7 @@ def production_shapes() -> dict[str, tuple[int, ...]]:
     """Path -> shape of openpi's production pi0.5 (the listing's second section)."""
     section = SIZES.read_text().split("## production size")[1]
     shapes = {}
-    for line in section.splitlines():
+    for line in section.splitlines()[1:]:
         if line and not line.startswith("#"):
             path, shape, _ = line.split("\t")
             shapes[path] = tuple(int(d) for d in shape.strip("()").split(",") if d.strip())

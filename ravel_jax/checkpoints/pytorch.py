@@ -57,6 +57,7 @@ import pathlib
 import shutil
 from collections.abc import Callable, Iterator, Mapping
 
+import jax
 import numpy as np
 from tqdm import tqdm
 
@@ -369,18 +370,19 @@ class TensorMap:
 def _bind_to_torch(rule: _Rule, shape: Shape, prefix: str) -> TensorMap:
     """Binds `rule` to the JAX leaf shape `shape` (export direction)."""
     transform = _TRANSFORMS[rule.kind]
+    parts = len(rule.torch_names) if len(rule.torch_names) > 1 else None
+    lead = int(rule.stacked) + (parts is not None)
+    want = f">= {lead}" if transform.rank is None else str(transform.rank + lead)
+    if len(shape) < lead or (transform.rank is not None and len(shape) != transform.rank + lead):
+        raise CheckpointMismatchError(f"{rule.jax_path}: expected rank {want}, found shape {shape}")
     depth = shape[0] if rule.stacked else None
     rest = shape[1:] if rule.stacked else shape
-    parts = len(rule.torch_names) if len(rule.torch_names) > 1 else None
     if parts is not None:
-        if not rest or rest[0] != parts:
+        if rest[0] != parts:
             raise CheckpointMismatchError(
                 f"{rule.jax_path}: expected {parts} parts on axis {int(rule.stacked)}, found shape {shape}"
             )
         rest = rest[1:]
-    if (rule.stacked and not shape) or (transform.rank is not None and len(rest) != transform.rank):
-        want = (transform.rank or 0) + (depth is not None) + (parts is not None)
-        raise CheckpointMismatchError(f"{rule.jax_path}: expected rank {want}, found shape {shape}")
     names = tuple(
         prefix + template.format(layer=layer)
         for layer in (range(depth) if depth is not None else [None])
@@ -735,6 +737,7 @@ def non_weight_fields(metadata: Mapping[str, str], config_json: dict | None, sou
 
 SAFETENSORS_NAME = "model.safetensors"
 CONFIG_NAME = "config.json"
+_HOST = jax.devices("cpu")[0]
 
 
 def export_checkpoint(
@@ -877,8 +880,8 @@ def import_checkpoint(
     Accepts openpi's PyTorch layout and LeRobot's (`model.` prefix). Writes `<out_dir>/params`
     (orbax, pure dict) and copies `assets/` found beside the safetensors file. `dtype` (None:
     as stored) casts every leaf; `heads` as in `plan_torch_checkpoint`. Holds the converted tree
-    (one copy of the weights) and one torch tensor at a time. Checks everything before writing;
-    atomic like `export_checkpoint`.
+    (one copy of the weights, as host jax.Arrays) plus one leaf in transit. Checks everything
+    before writing; atomic like `export_checkpoint`.
     """
     plan = plan_torch_checkpoint(source, keep_extra, heads)
     out_dir = pathlib.Path(out_dir)
@@ -888,7 +891,9 @@ def import_checkpoint(
     with SafetensorsReader(plan.file) as reader:
         for m in tqdm(plan.maps, desc="to-openpi", disable=not progress):
             leaf = m.to_jax(reader.read)
-            flat[m.jax_path] = leaf if dtype is None else leaf.astype(dtype)
+            # As jax.Array, orbax writes the tree without staging a second host copy of it.
+            flat[m.jax_path] = jax.device_put(leaf if dtype is None else leaf.astype(dtype), _HOST)
+            del leaf
     assets = openpi.list_assets(plan.directory)
     return openpi.write_checkpoint(out_dir, openpi.unflatten(flat), assets, overwrite=overwrite)
 
