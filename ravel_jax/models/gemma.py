@@ -19,7 +19,7 @@ The KV cache is `KVCache(k, v)`, each [L, B, S, K, H] in the activation dtype, k
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -28,7 +28,7 @@ from flax import nnx
 
 from ravel_jax.config import GemmaConfig
 from ravel_jax.models.linear import Dense, lecun_normal, zeros
-from ravel_jax.models.scan import scan_layers
+from ravel_jax.models.scan import scan_layer_range, scan_layers
 
 Array = jax.Array
 RMS_EPS = 1e-6
@@ -281,6 +281,7 @@ class Gemma(nnx.Module):
         for i, (c, adaptive) in enumerate(zip(configs, adarms)):
             suffix = "" if i == 0 else f"_{i}"
             setattr(self, f"final_norm{suffix}", make_norm(c.width, adaptive, c.width, rngs))
+        self.depth = configs[0].depth
         self.dtype = dtype
 
     def embed(self, tokens: Array) -> Array:
@@ -295,6 +296,7 @@ class Gemma(nnx.Module):
         cache: KVCache | None = None,
         *,
         remat: bool = False,
+        adapters: Sequence[tuple[int, Callable[[Array], Array]]] = (),
     ) -> tuple[list[Array | None], KVCache]:
         """Runs the layers over each expert's tokens and final-norms the outputs.
 
@@ -304,6 +306,9 @@ class Gemma(nnx.Module):
           mask: [B, T, S] which keys each query may attend; S = cache length + T.
           conds: per expert, the adaRMS conditioning [B, C] or [B, T_i, C], or None.
           cache: the prefix KVCache to attend to, or None.
+          adapters: (l, f) pairs, l increasing: after layer l, the action expert's (expert 1)
+            stream becomes f(stream) [B, T_1, D_1] (RAVEL's FOP adapters). The layers then run
+            as one scan per segment between adapters; with none, as one scan.
 
         Returns:
           (outputs, kv): final-normed outputs per expert (None where absent) and the KVCache of
@@ -315,7 +320,10 @@ class Gemma(nnx.Module):
         def body(layer, carry, layer_cache):
             return layer(carry, positions, mask, conds, layer_cache)
 
-        xs, kv = scan_layers(self.layers, body, xs, cache, remat=remat)
+        if adapters:
+            xs, kv = self._scan_with_adapters(body, xs, cache, adapters, remat)
+        else:
+            xs, kv = scan_layers(self.layers, body, xs, cache, remat=remat)
         outs = []
         for i, x in enumerate(xs):
             if x is None:
@@ -324,3 +332,20 @@ class Gemma(nnx.Module):
             norm = getattr(self, "final_norm" if i == 0 else f"final_norm_{i}")
             outs.append(norm(x, conds[i])[0])
         return outs, kv
+
+    def _scan_with_adapters(self, body, xs, cache, adapters, remat):
+        """The layer scan cut after every adapter layer, the adapter applied to expert 1 there."""
+        layers = [layer for layer, _ in adapters]
+        if layers != sorted(set(layers)) or layers[0] < 0 or layers[-1] >= self.depth:
+            raise ValueError(
+                f"adapter layers {layers} must be strictly increasing within 0..{self.depth - 1}"
+            )
+        after = dict(adapters)
+        kvs, start = [], 0
+        for stop in sorted({*(layer + 1 for layer in layers), self.depth}):
+            xs, kv = scan_layer_range(self.layers, body, xs, cache, start, stop, remat=remat)
+            kvs.append(kv)
+            if stop - 1 in after:
+                xs = [xs[0], after[stop - 1](xs[1]), *xs[2:]]
+            start = stop
+        return xs, jax.tree.map(lambda *parts: jnp.concatenate(parts, axis=0), *kvs)

@@ -11,12 +11,15 @@ per-token path is the same computation as the per-sample one.
 
 The parameter tree of `Pi0` is openpi's pure-dict tree, path for path: `PaliGemma/img/...`,
 `PaliGemma/llm/...`, `action_in_proj`, `action_out_proj`, and `time_mlp_in/out` (pi0.5) or
-`state_proj`, `action_time_mlp_in/out` (pi0). RAVEL's offset encoder adds `offset_mlp_in/out`.
+`state_proj`, `action_time_mlp_in/out` (pi0). RAVEL's offset encoder adds `offset_mlp_in/out`;
+its Fast Observation Pathway (`ravel_jax.models.fop`) adds the `fop` subtree, and `velocity` /
+`velocity_joint` then take the current observation as a `FopObservation`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +27,8 @@ from flax import nnx
 
 from ravel_jax import flow
 from ravel_jax.config import Pi0Config
+from ravel_jax.errors import ObservationError
+from ravel_jax.models.fop import FastObservationPathway, FopObservation
 from ravel_jax.models.gemma import Gemma, KVCache
 from ravel_jax.models.linear import Dense
 from ravel_jax.models.siglip import Siglip
@@ -88,6 +93,8 @@ class Pi0(nnx.Module):
             self.offset_mlp_in = Dense(e, e, rngs=rngs)
             self.offset_mlp_out = Dense(e, e, rngs=rngs, zero_init=True)
         self.action_out_proj = Dense(e, config.action_dim, rngs=rngs)
+        if config.fop is not None:
+            self.fop = FastObservationPathway(config, rngs=rngs)
 
     # -- prefix ------------------------------------------------------------------------------
 
@@ -170,6 +177,19 @@ class Pi0(nnx.Module):
         input_mask = jnp.ones((batch, tokens.shape[1]), jnp.bool_)
         return tokens, input_mask, ar_mask, cond
 
+    def fop_adapters(self, fop_obs: FopObservation | None) -> Sequence[tuple[int, Callable]]:
+        """The (layer, adapter) pairs for `Gemma(adapters=...)` from the current observation;
+        () for a model without FOP."""
+        if self.config.fop is None:
+            if fop_obs is not None:
+                raise ObservationError("a FOP observation was given, but the model has no FOP (config.fop)")
+            return ()
+        if fop_obs is None:
+            raise ObservationError(
+                "the model has FOP (config.fop): pass fop_obs, the current observation as a FopObservation"
+            )
+        return self.fop.layer_adapters(fop_obs)
+
     def velocity(
         self,
         context: PrefixContext,
@@ -177,10 +197,12 @@ class Pi0(nnx.Module):
         x_t: Array,
         time: Array,
         offset: Array | None = None,
+        fop_obs: FopObservation | None = None,
     ) -> Array:
         """One action-expert pass against a cached prefix: v_t [B, H, A] (openpi's clock).
 
-        `state` [B, A] is read only for pi0's state token (pi0.5 may take None).
+        `state` [B, A] is read only for pi0's state token (pi0.5 may take None). `fop_obs`: the
+        current observation (images [B, h, w, 3], state [B, A]); required with FOP, else None.
         """
         tokens, suffix_mask, suffix_ar, cond = self.embed_suffix(state, x_t, time, offset)
         prefix_mask = context.prefix_mask
@@ -193,14 +215,29 @@ class Pi0(nnx.Module):
             - 1
         )
         (_, suffix_out), _ = self.PaliGemma.llm(
-            [None, tokens], positions, mask, conds=[None, cond], cache=context.kv_cache
+            [None, tokens],
+            positions,
+            mask,
+            conds=[None, cond],
+            cache=context.kv_cache,
+            adapters=self.fop_adapters(fop_obs),
         )
         return self.action_out_proj(suffix_out[:, -x_t.shape[1] :])
 
     def velocity_joint(
-        self, obs, x_t: Array, time: Array, offset: Array | None = None, *, remat: bool = False
+        self,
+        obs,
+        x_t: Array,
+        time: Array,
+        offset: Array | None = None,
+        *,
+        remat: bool = False,
+        fop_obs: FopObservation | None = None,
     ) -> Array:
-        """v_t [B, H, A] from one joint prefix + suffix forward (the training path)."""
+        """v_t [B, H, A] from one joint prefix + suffix forward (the training path).
+
+        `fop_obs` as in `velocity` (in training, the observation at t_a, not `obs` at t_o).
+        """
         prefix_tokens, prefix_mask, prefix_ar = self.embed_prefix(obs)
         suffix_tokens, suffix_mask, suffix_ar, cond = self.embed_suffix(obs.state, x_t, time, offset)
         input_mask = jnp.concatenate([prefix_mask, suffix_mask], axis=1)
@@ -208,7 +245,12 @@ class Pi0(nnx.Module):
         mask = make_attn_mask(input_mask, ar_mask)
         positions = jnp.cumsum(input_mask.astype(jnp.int32), axis=1) - 1
         (_, suffix_out), _ = self.PaliGemma.llm(
-            [prefix_tokens, suffix_tokens], positions, mask, conds=[None, cond], remat=remat
+            [prefix_tokens, suffix_tokens],
+            positions,
+            mask,
+            conds=[None, cond],
+            remat=remat,
+            adapters=self.fop_adapters(fop_obs),
         )
         return self.action_out_proj(suffix_out[:, -x_t.shape[1] :])
 

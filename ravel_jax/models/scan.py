@@ -4,7 +4,9 @@ openpi stores every per-layer parameter stacked along axis 0 (18 Gemma layers, 2
 and runs them with a scan; a scan also reproduces its bf16 numbers bit for bit where an unrolled
 loop does not. A layer module here holds the stacked parameters; `scan_layers` splits it into its
 graph and state, scans over the state's leading axis and merges one slice back into a module for
-each step, so the layer's `__call__` sees the parameters of one layer.
+each step, so the layer's `__call__` sees the parameters of one layer. `scan_layer_range`
+scans a sub-range of the layers, to run a stack in segments; `take_layers` cuts one layer (or a
+sub-range) out of a stack.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
 from flax import nnx
 
 
@@ -41,3 +44,42 @@ def scan_layers(
     if remat:
         step = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable)
     return jax.lax.scan(step, carry, (state, xs))
+
+
+def scan_layer_range(
+    layer_stack: nnx.Module,
+    body: Callable[[nnx.Module, Any, Any], tuple[Any, Any]],
+    carry: Any,
+    xs: Any,
+    start: int,
+    stop: int,
+    *,
+    remat: bool = False,
+) -> tuple[Any, Any]:
+    """`scan_layers` over layers start..stop-1 of `layer_stack` (and of `xs`) only.
+
+    Each step reads its layer from the whole stack in place, as `scan_layers` does, so no copy
+    of the sub-range is made. The carry passes an optimisation barrier on the way in and out:
+    XLA inlines a one-step loop, and without the barrier would fuse that layer with its
+    neighbours and round differently from the same layer inside a longer scan.
+    """
+    graphdef, state = nnx.split(layer_stack)
+
+    def step(carry, index):
+        def at(leaf):
+            return jax.lax.dynamic_index_in_dim(leaf, index, keepdims=False)
+
+        x = None if xs is None else jax.tree.map(at, xs)
+        return body(nnx.merge(graphdef, jax.tree.map(at, state)), carry, x)
+
+    if remat:
+        step = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable)
+    carry = jax.lax.optimization_barrier(carry)
+    carry, ys = jax.lax.scan(step, carry, jnp.arange(start, stop))
+    return jax.lax.optimization_barrier(carry), ys
+
+
+def take_layers(layer_stack: nnx.Module, index: int | slice) -> nnx.Module:
+    """The layers `index` of `layer_stack`: a slice keeps the layer axis, an int drops it."""
+    graphdef, state = nnx.split(layer_stack)
+    return nnx.merge(graphdef, jax.tree.map(lambda leaf: leaf[index], state))
