@@ -737,7 +737,6 @@ def non_weight_fields(metadata: Mapping[str, str], config_json: dict | None, sou
 
 SAFETENSORS_NAME = "model.safetensors"
 CONFIG_NAME = "config.json"
-_HOST = jax.devices("cpu")[0]
 
 
 def export_checkpoint(
@@ -887,12 +886,12 @@ def import_checkpoint(
     out_dir = pathlib.Path(out_dir)
     if out_dir.exists() and not overwrite:
         raise CheckpointError(f"{out_dir}: already exists (pass --overwrite to replace it)")
-    flat = {}
+    flat, host = {}, jax.devices("cpu")[0]
     with SafetensorsReader(plan.file) as reader:
         for m in tqdm(plan.maps, desc="to-openpi", disable=not progress):
             leaf = m.to_jax(reader.read)
             # As jax.Array, orbax writes the tree without staging a second host copy of it.
-            flat[m.jax_path] = jax.device_put(leaf if dtype is None else leaf.astype(dtype), _HOST)
+            flat[m.jax_path] = jax.device_put(leaf if dtype is None else leaf.astype(dtype), host)
             del leaf
     assets = openpi.list_assets(plan.directory)
     return openpi.write_checkpoint(out_dir, openpi.unflatten(flat), assets, overwrite=overwrite)
