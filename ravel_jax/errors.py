@@ -23,3 +23,23 @@ class ObservationError(RavelError):
 
 class TokenizerError(RavelError):
     """The SentencePiece model file is missing or cannot be loaded."""
+
+
+class SceneError(RavelError):
+    """An environment scene or task specification is inconsistent (shape, size, slot count)."""
+
+
+class TaskNotFoundError(RavelError, KeyError):
+    """A task or split name is not in the environment registry."""
+
+
+class DatasetError(RavelError):
+    """A LeRobot dataset on disk is missing a file, a feature, or has inconsistent metadata."""
+
+
+class WireFormatError(RavelError):
+    """A websocket message is not openpi's msgpack-numpy, or holds a dtype the wire rejects."""
+
+
+class RequestError(RavelError):
+    """A decoded policy-server request is not an observation the policy can take."""
