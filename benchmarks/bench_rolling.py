@@ -109,7 +109,8 @@ def main(argv=None) -> None:
     parser.add_argument("--text-tokens", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=200)
     parser.add_argument("--prefill-repeats", type=int, default=50)
-    parser.add_argument("--label", default="baseline", help="names this run's variant (flags)")
+    parser.add_argument("--label", default="", help="names this run's variant (flags)")
+    parser.add_argument("--layout", choices=["serving", "stacked"], default="serving")
     parser.add_argument("--results", help="Markdown file to append the table to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--rows", help="comma-separated subset of rows to measure (default: all)")
@@ -131,8 +132,8 @@ def main(argv=None) -> None:
         )
     graphdef, params = random_params(model_config, seed=0)
     model = nnx.merge(graphdef, params)
-    policy = RollingPolicy(model, rolling_config)
-    params = policy.params
+    policy = RollingPolicy(model, rolling_config, args.layout)
+    graphdef, params = policy.graphdef, policy.params
     obs = random_observation(model_config, 1)
     noise = jax.random.normal(
         jax.random.key(1), (1, model_config.action_horizon, model_config.action_dim)
@@ -224,7 +225,7 @@ def main(argv=None) -> None:
     date = datetime.date.today().isoformat()
     base = statistics.median(rows["sync_full_10"][0]) if "sync_full_10" in rows else None
     header = (
-        f"\n### Rolling inference latency, pi0.5 size, bf16 ({args.label})\n\n"
+        f"\n### Rolling inference latency, pi0.5 size, bf16 ({args.layout} layout{', ' + args.label if args.label else ''})\n\n"
         f"{card}, {date}, commit {commit}; batch 1, 3 cameras, {args.text_tokens} text tokens, "
         f"K={args.slots}, h={args.actions_per_slot}, jax {jax.__version__}. Ratio: median over "
         f"sync_full_10 (the full-denoising baseline, measured in the same run). Roofline: XLA cost "

@@ -66,13 +66,12 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--top", type=int, default=12)
-    parser.add_argument("--unroll", action="store_true", help="run the layers unrolled")
+    parser.add_argument("--layout", choices=["serving", "stacked"], default="serving")
     args = parser.parse_args(argv)
 
-    layout = {"unroll_layers": True} if args.unroll else {}
-    config = Pi0Config(pi05=True, action_horizon=10, offset_conditioning=True, **layout)
+    config = Pi0Config(pi05=True, action_horizon=10, offset_conditioning=True)
     graphdef, params = random_params(config, seed=0)
-    policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1))
+    policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), args.layout)
     obs = random_observation(config, 1)
     context = jax.block_until_ready(policy.encode_context(policy.params, obs))
     delta = temporal_offset(jnp.array([3]), 10)
@@ -95,7 +94,7 @@ def main(argv=None) -> None:
         by_name[e["name"]][0] += 1
         by_name[e["name"]][1] += e["dur"]
     steps = args.steps
-    print(f"\n### Rolling-step profile ({'unrolled' if args.unroll else 'scanned'} layers)\n")
+    print(f"\n### Rolling-step profile ({args.layout} layout)\n")
     print(f"{jax.devices()[0].device_kind}; {steps} steps under jax.profiler.trace\n")
     print("| per step | value |\n| --- | ---: |")
     print(f"| wall ms (median) | {statistics.median(walls):.3f} |")

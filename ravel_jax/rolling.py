@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from ravel_jax.models.layer_list import to_serving_layout
 from ravel_jax.models.pi0 import Pi0, PrefixContext
 
 Array = jax.Array
@@ -187,7 +188,14 @@ class RollingPolicy:
     None for one without.
     """
 
-    def __init__(self, model: Pi0, config: RollingConfig):
+    def __init__(self, model: Pi0, config: RollingConfig, layout: str = "serving"):
+        """`layout`: "serving" runs the layers as straight-line code over per-layer weight copies
+        (`ravel_jax.models.layer_list`; the fast path on GPU, at the cost of a second copy of the
+        layer weights while the caller keeps `model`); "stacked" scans the model's own arrays."""
+        if layout not in ("serving", "stacked"):
+            raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
+        if layout == "serving":
+            model = to_serving_layout(nnx.merge(*nnx.split(model)))
         model_config = model.config
         if config.horizon != model_config.action_horizon:
             raise ValueError(
@@ -196,7 +204,8 @@ class RollingPolicy:
             )
         self.config = config
         self.model_config = model_config
-        graphdef, self.params = nnx.split(model)
+        self.graphdef, self.params = nnx.split(model)
+        graphdef = self.graphdef
         uses_offset = model_config.offset_conditioning
 
         def encode_context(params, obs) -> PrefixContext:

@@ -6,7 +6,8 @@ loop does not. A layer module here holds the stacked parameters; `scan_layers` s
 graph and state, scans over the state's leading axis and merges one slice back into a module for
 each step, so the layer's `__call__` sees the parameters of one layer. `scan_layer_range`
 scans a sub-range of the layers, to run a stack in segments; `take_layers` cuts one layer (or a
-sub-range) out of a stack.
+sub-range) out of a stack. Both also run a `LayerList` (the serving layout of
+`ravel_jax.models.layer_list`), as straight-line code over its per-layer modules.
 """
 
 from __future__ import annotations
@@ -16,6 +17,12 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 from flax import nnx
+
+from ravel_jax.models.layer_list import LayerList, run_unrolled
+
+
+def _maybe_remat(body, remat: bool):
+    return jax.checkpoint(body, policy=jax.checkpoint_policies.nothing_saveable) if remat else body
 
 
 def scan_layers(
@@ -35,14 +42,15 @@ def scan_layers(
       xs: per-layer inputs with the layer axis first (e.g. one layer's KV cache), or None.
       remat: rematerialise each layer in the backward pass (saves activation memory in training).
     """
+    if isinstance(layer_stack, LayerList):
+        return run_unrolled(layer_stack, _maybe_remat(body, remat), carry, xs)
     graphdef, state = nnx.split(layer_stack)
 
     def step(carry, inputs):
         layer_state, x = inputs
         return body(nnx.merge(graphdef, layer_state), carry, x)
 
-    if remat:
-        step = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable)
+    step = _maybe_remat(step, remat)
     return jax.lax.scan(step, carry, (state, xs))
 
 
@@ -63,6 +71,12 @@ def scan_layer_range(
     XLA inlines a one-step loop, and without the barrier would fuse that layer with its
     neighbours and round differently from the same layer inside a longer scan.
     """
+    if isinstance(layer_stack, LayerList):
+        sub = LayerList(list(layer_stack.layers[start:stop]))
+        sub_xs = None if xs is None else jax.tree.map(lambda leaf: leaf[start:stop], xs)
+        carry = jax.lax.optimization_barrier(carry)
+        carry, ys = run_unrolled(sub, _maybe_remat(body, remat), carry, sub_xs)
+        return jax.lax.optimization_barrier(carry), ys
     graphdef, state = nnx.split(layer_stack)
 
     def step(carry, index):
@@ -72,8 +86,7 @@ def scan_layer_range(
         x = None if xs is None else jax.tree.map(at, xs)
         return body(nnx.merge(graphdef, jax.tree.map(at, state)), carry, x)
 
-    if remat:
-        step = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable)
+    step = _maybe_remat(step, remat)
     carry = jax.lax.optimization_barrier(carry)
     carry, ys = jax.lax.scan(step, carry, jnp.arange(start, stop))
     return jax.lax.optimization_barrier(carry), ys
