@@ -128,13 +128,26 @@ class Attention(nnx.Module):
         self.num_kv_heads = configs[0].num_kv_heads
         self.head_dim = configs[0].head_dim
 
-    def _weights(self, i: int):
+    def _project(self, i: int, x: Array) -> tuple[Array, Array, Array]:
+        """q [B, T, N, H], k and v [B, T, K, H] of expert i's tokens x [B, T, D].
+
+        In the serving layout (`ravel_jax.models.layer_list`) the three projections are one
+        matrix `qkv_proj` [D, (N + 2K) H]; in openpi's layout they are `q_einsum` [N, D, H] and
+        `kv_einsum` [2, K, D, H].
+        """
         suffix = "" if i == 0 else f"_{i}"
-        return (
-            getattr(self, f"q_einsum{suffix}"),
-            getattr(self, f"kv_einsum{suffix}"),
-            getattr(self, f"attn_vec_einsum{suffix}"),
-        )
+        if hasattr(self, f"qkv_proj{suffix}"):
+            b, t, _ = x.shape
+            qkv = getattr(self, f"qkv_proj{suffix}")
+            y = jnp.dot(x, qkv.w[...].astype(x.dtype)).reshape(b, t, -1, self.head_dim)
+            n = y.shape[2] - 2 * self.num_kv_heads
+            return y[:, :, :n], *jnp.split(y[:, :, n:], 2, axis=2)
+        q = getattr(self, f"q_einsum{suffix}")("BTD,NDH->BTNH", x)
+        k, v = getattr(self, f"kv_einsum{suffix}")("BSD,CKDH->CBSKH", x)
+        return q, k, v
+
+    def _out(self, i: int):
+        return getattr(self, "attn_vec_einsum" if i == 0 else f"attn_vec_einsum_{i}")
 
     def __call__(
         self,
@@ -152,9 +165,8 @@ class Attention(nnx.Module):
         for i, x in enumerate(xs):
             if x is None:
                 continue
-            q_einsum, kv_einsum, _ = self._weights(i)
-            qs.append(q_einsum("BTD,NDH->BTNH", x))
-            k, v = kv_einsum("BSD,CKDH->CBSKH", x)
+            q, k, v = self._project(i, x)
+            qs.append(q)
             ks.append(k)
             vs.append(v)
         # q: [B, T, N, H]; k, v: [B, T, K, H]
@@ -183,15 +195,18 @@ class Attention(nnx.Module):
             if x is None:
                 outs.append(None)
                 continue
-            _, _, attn_vec_einsum = self._weights(i)
             end = start + x.shape[1]
-            outs.append(attn_vec_einsum("BTNH,NHD->BTD", encoded[:, start:end]))
+            outs.append(self._out(i)("BTNH,NHD->BTD", encoded[:, start:end]))
             start = end
         return outs, new_kv
 
 
 class FeedForward(nnx.Module):
-    """GeGLU MLP: gelu_tanh(x W[0]) * (x W[1]) then `linear`; gating_einsum [2, D, F]."""
+    """GeGLU MLP: gelu_tanh(x W[0]) * (x W[1]) then `linear`; gating_einsum [2, D, F].
+
+    In the serving layout (`ravel_jax.models.layer_list`) the two branches are one matrix
+    `gate_up` [D, 2F] ([gate | up]), read by one GEMM.
+    """
 
     def __init__(self, config: GemmaConfig, *, rngs: nnx.Rngs):
         stack = (config.depth,)
@@ -201,9 +216,13 @@ class FeedForward(nnx.Module):
         self.linear = nnx.Param(lecun_normal(rngs, (*stack, config.mlp_dim, config.width), config.mlp_dim))
 
     def __call__(self, x: Array) -> Array:
-        w = self.gating_einsum[...].astype(x.dtype)
-        gate = jax.nn.gelu(jnp.dot(x, w[0]), approximate=True)
-        return jnp.dot(gate * jnp.dot(x, w[1]), self.linear[...].astype(x.dtype))
+        if hasattr(self, "gate_up"):
+            gate, up = jnp.split(jnp.dot(x, self.gate_up[...].astype(x.dtype)), 2, axis=-1)
+        else:
+            w = self.gating_einsum[...].astype(x.dtype)
+            gate, up = jnp.dot(x, w[0]), jnp.dot(x, w[1])
+        hidden = jax.nn.gelu(gate, approximate=True) * up
+        return jnp.dot(hidden, self.linear[...].astype(x.dtype))
 
 
 def gated_residual(x: Array, y: Array, gate: Array | None) -> Array:

@@ -5,7 +5,7 @@ GPU a scan over stacked weights costs, per layer, a dynamic slice (a device copy
 and a host round trip for the loop condition; at batch 1 a rolling step is dominated by exactly
 that. `to_serving_layout` splits each stack into a `LayerList` of per-layer modules, once, so the
 layers run as straight-line code reading each weight where it lies. The maths is the same layer
-`__call__`; only the program around it changes.
+`__call__`; only the program around it and the layout of the projection weights change.
 """
 
 from __future__ import annotations
@@ -51,33 +51,51 @@ def run_unrolled(
     return carry, jax.tree.map(lambda *leaves: jnp.stack(leaves), *ys)
 
 
-def to_serving_layout(model) -> Any:
-    """Puts a Pi0's Gemma layers and SigLIP blocks in the serving layout, in place; returns it.
+def fuse_projections(layer: nnx.Module) -> nnx.Module:
+    """Rearranges one Gemma layer (unstacked) for serving, in place: per expert, q and kv become
+    one [D, (N + 2K) H] matrix `qkv_proj`, the MLP's two branches one [D, 2F] matrix `gate_up`.
 
-    The per-layer weights are copies, so the model holds both layouts only until the stacked
-    arrays it replaced are dropped. Parameter paths change (`layers/layers/<i>/...`): convert
-    back with `to_stacked_layout` before saving a checkpoint.
+    The same numbers, laid out so that each projection is one plain GEMM with no weight
+    transpose in the program (the GPU profile showed a transpose of q's and kv's weights in
+    every layer of every step).
+    """
+    attn = layer.attn
+    for i in range(attn.num_experts):
+        suffix = "" if i == 0 else f"_{i}"
+        q = getattr(attn, f"q_einsum{suffix}").w[...]
+        kv = getattr(attn, f"kv_einsum{suffix}").w[...]
+        n, d, h = q.shape
+        qkv = jnp.concatenate(
+            [q.transpose(1, 0, 2).reshape(d, -1), kv.transpose(2, 0, 1, 3).reshape(d, -1)], axis=1
+        )
+        delattr(attn, f"q_einsum{suffix}")
+        delattr(attn, f"kv_einsum{suffix}")
+        setattr(attn, f"qkv_proj{suffix}", _Weight(qkv))
+        mlp = getattr(layer, f"mlp{suffix}")
+        gating = mlp.gating_einsum[...]
+        mlp.gate_up = nnx.Param(gating.transpose(1, 0, 2).reshape(gating.shape[1], -1))
+        del mlp.gating_einsum
+    return layer
+
+
+class _Weight(nnx.Module):
+    def __init__(self, w):
+        self.w = nnx.Param(w)
+
+
+def to_serving_layout(model) -> Any:
+    """Puts a Pi0 in the serving layout, in place, and returns it: Gemma layers and SigLIP blocks
+    as LayerLists, each Gemma layer's projections fused (`fuse_projections`).
+
+    One way: the arrays are rearranged copies, and parameter paths change (`layers/layers/<i>/
+    attn/qkv_proj/w`, ...), so keep the checkpoint-layout model for saving. It holds the layer
+    weights twice only until the caller drops the original.
     """
     llm, vision = model.PaliGemma.llm, model.PaliGemma.img.Transformer
     if not isinstance(llm.layers, LayerList):
         llm.layers = unstack(llm.layers)
+        for layer in llm.layers.layers:
+            fuse_projections(layer)
     if not isinstance(vision.encoderblock, LayerList):
         vision.encoderblock = unstack(vision.encoderblock)
-    return model
-
-
-def restack(layer_list: LayerList) -> nnx.Module:
-    """The inverse of `unstack`: one module with parameters stacked on axis 0."""
-    graphdef, _ = nnx.split(layer_list.layers[0])
-    states = [nnx.split(layer)[1] for layer in layer_list.layers]
-    return nnx.merge(graphdef, jax.tree.map(lambda *a: jnp.stack(a), *states))
-
-
-def to_stacked_layout(model) -> Any:
-    """Puts a model in serving layout back into the checkpoint (stacked) layout, in place."""
-    llm, vision = model.PaliGemma.llm, model.PaliGemma.img.Transformer
-    if isinstance(llm.layers, LayerList):
-        llm.layers = restack(llm.layers)
-    if isinstance(vision.encoderblock, LayerList):
-        vision.encoderblock = restack(vision.encoderblock)
     return model
