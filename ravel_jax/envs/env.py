@@ -89,6 +89,7 @@ class DynamicObjectEnv:
         self._split_id = SEED_SPLITS.index(task.split) if task.split in SEED_SPLITS else 0
         rest = [o.rest_height for o in task.scene.objects]
         self.rest_z = np.asarray(rest, np.float32) + self.scene.surface_height
+        self._sliding = np.asarray([o.shape == "box" for o in task.scene.objects])
         self.action_low = np.array([r[0] for r in GRIPPER_RANGE] + [-YAW_LIMIT, -1.0], np.float32)
         self.action_high = np.array([r[1] for r in GRIPPER_RANGE] + [YAW_LIMIT, 1.0], np.float32)
 
@@ -193,7 +194,8 @@ class DynamicObjectEnv:
             grasp = d.qpos[self.scene.gripper_qpos[:3]]
             on_surface = pos[:, 2] < rest_z + 0.01
             free = jnp.linalg.norm(pos - grasp, axis=-1) > SERVO_CLEARANCE
-            wrench = motion_lib.servo_wrench(v_des, lin[:, :2], ang[:, 2], on_surface & free)
+            wrench = motion_lib.servo_wrench(v_des, lin[:, :2], ang[:, 2], on_surface & free,
+                                             self._sliding)
             d = d.replace(xfrc_applied=d.xfrc_applied.at[bodies].set(wrench))
             return mjx.step(self.mjx_model, d), None
 

@@ -4,7 +4,7 @@ Motion is force-driven so contacts and grasps stay physical. Each control tick t
 velocity `v_des` of every object is advanced (heading turns, speed decays, stop-and-go gating,
 reflection at the rim, Poisson kicks). Each physics substep a horizontal force
 `F = m * (k_v * (v_des - v_xy) + mu * g * v_des / |v_des|)` (servo plus sliding-friction
-feed-forward) and a yaw-damping torque are applied at the object's centre, but only while the
+feed-forward, for sliding boxes only; balls and capsules roll) and a yaw-damping torque are applied at the object's centre, but only while the
 object rests on its surface and the gripper is not at it (the DOM condition: not touched or
 lifted). A conveyor belt carries its objects by friction instead (servo off for them).
 
@@ -117,14 +117,18 @@ def advance_motion(
 
 
 def servo_wrench(
-    v_des: jax.Array, vel_xy: jax.Array, ang_vel_z: jax.Array, active: jax.Array
+    v_des: jax.Array, vel_xy: jax.Array, ang_vel_z: jax.Array, active: jax.Array,
+    sliding: jax.Array,
 ) -> jax.Array:
     """External wrench [O, 6] (force xyz, torque xyz; world frame, at the centre of mass).
 
-    v_des, vel_xy: [O, 2]; ang_vel_z: [O]; active: [O] bool (servo applies to this object now).
+    v_des, vel_xy: [O, 2]; ang_vel_z: [O]; active: [O] bool (servo applies to this object now);
+    sliding: [O] bool, objects that slide (boxes) get the friction feed-forward, rolling ones
+    (spheres, capsules) do not.
     """
     speed = jnp.linalg.norm(v_des, axis=-1, keepdims=True)
-    feed_forward = TABLE_FRICTION * GRAVITY * v_des / jnp.maximum(speed, 1e-6)
+    feed_forward = (TABLE_FRICTION * GRAVITY * v_des / jnp.maximum(speed, 1e-6)
+                    * jnp.asarray(sliding)[:, None])
     force_xy = OBJECT_MASS * (SERVO_GAIN * (v_des - vel_xy) + feed_forward)
     torque_z = -YAW_DAMPING * ang_vel_z
     zeros = jnp.zeros_like(torque_z)
