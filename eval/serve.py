@@ -1,0 +1,77 @@
+"""`ravel-serve`: serve a checkpoint (the bundled fixture-size one by default) to openpi clients.
+
+    ravel-serve [CHECKPOINT] --mode sync|rolling [--design threads|interleaved] [--port 8000]
+
+sync: each request gets a chunk of H actions, as openpi's server. rolling: each request is one
+control tick and gets the next slot's h actions while the VLM context refreshes in the
+background. Binds 127.0.0.1 unless --host says otherwise; answers GET /healthz.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="ravel-serve", description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint", nargs="?", help="openpi checkpoint dir (default: bundled)")
+    parser.add_argument("--tokenizer", help="SentencePiece model (default: the bundled stand-in)")
+    parser.add_argument("--asset-id")
+    parser.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
+    parser.add_argument("--action-horizon", type=int)
+    parser.add_argument("--max-token-len", type=int)
+    parser.add_argument("--mode", choices=["sync", "rolling"], default="sync")
+    parser.add_argument("--design", choices=["threads", "interleaved"], default="threads")
+    parser.add_argument("--pieces", type=int, default=4, help="interleaved: prefill pieces")
+    parser.add_argument("--actions-per-slot", type=int, default=1, help="rolling: h")
+    parser.add_argument("--control-hz", type=float, default=30.0, help="rolling: rate p counts in")
+    parser.add_argument("--delta0", type=float, default=0.0, help="rolling: temporal-offset bias")
+    parser.add_argument(
+        "--max-offset", type=int, default=30,
+        help="rolling: hold the last action once the context is this many control steps old",
+    )
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument("--max-request-mb", type=float, default=32.0)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    from ravel_jax.policy import load_policy
+    from ravel_jax.runtime import RuntimeConfig
+    from ravel_jax.serving import policy_server
+
+    policy = load_policy(
+        args.checkpoint,
+        tokenizer=args.tokenizer,
+        asset_id=args.asset_id,
+        dtype=args.dtype,
+        action_horizon=args.action_horizon,
+        max_token_len=args.max_token_len,
+    )
+    runtime_config = RuntimeConfig(
+        control_hz=args.control_hz,
+        delta0=args.delta0,
+        max_offset=args.max_offset,
+        design=args.design,
+    )
+    server = policy_server(
+        policy,
+        args.mode,
+        runtime_config=runtime_config,
+        actions_per_slot=args.actions_per_slot,
+        pieces=args.pieces,
+        host=args.host,
+        port=args.port,
+        max_request_bytes=int(args.max_request_mb * 1024 * 1024),
+    )
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        logging.getLogger("ravel-serve").info("interrupted; shutting down")
+    finally:
+        server.close()
+
+
+if __name__ == "__main__":
+    main()

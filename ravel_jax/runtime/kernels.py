@@ -1,0 +1,77 @@
+"""The jitted functions of the runtime for one model, compiled once and shared by every loop.
+
+    encode(params, obs) -> PrefixContext                        the whole prefill (cold start,
+                                                                  the threads design's worker)
+    step(params, state, context, delta, robot_state, fop_obs)   one rolling update,
+        -> (actions [B, h, A], state)                              `RollingPolicy.rolling_step`
+    piece_tick(i)(params, carry, obs, state, context, delta, robot_state, fop_obs)
+        -> (actions [B, h, A], state, carry or PrefixContext)   the interleaved design: prefill
+                                                                  piece i and one rolling update
+                                                                  in one call; the last piece
+                                                                  returns the finished context
+    piece_only(i)(params, carry, obs) -> carry or PrefixContext  piece i alone (while the loop
+                                                                  holds its last action)
+
+Piece 0 starts a fresh carry (its `carry` argument is ignored: pass None). The rolling state and
+the carry (except into the last piece) are donated; a context is never donated, so a published one stays valid while the
+next is built. Shapes are fixed, so each function traces once per piece.
+"""
+
+from __future__ import annotations
+
+import jax
+from flax import nnx
+
+from ravel_jax.models.pi0 import Pi0
+from ravel_jax.rolling import RollingConfig, RollingPolicy, rolling_update
+from ravel_jax.runtime.interleaved import finish, plan_pieces, run_piece, start_carry
+
+
+class RuntimeKernels:
+    """Compiled entry points for `model` with `rolling_config`, the prefill in `pieces` pieces."""
+
+    def __init__(self, model: Pi0, rolling_config: RollingConfig, pieces: int = 1):
+        self.policy = RollingPolicy(model, rolling_config)
+        self.params = self.policy.params
+        self.model_config = model.config
+        self.rolling_config = rolling_config
+        self.pieces = plan_pieces(model.config, pieces)
+        self.encode = self.policy.encode_context
+        self.step = self.policy.rolling_step
+        graphdef = self.policy.graphdef
+        last = len(self.pieces) - 1
+
+        def advance(model, i, carry, obs):
+            carry = run_piece(model, self.pieces[i], start_carry(model, obs) if i == 0 else carry, obs)
+            return finish(carry) if i == last else carry
+
+        def make_tick(i):
+            def tick(params, carry, obs, state, context, delta, robot_state, fop_obs=None):
+                model = nnx.merge(graphdef, params)
+                out = advance(model, i, carry, obs)
+                actions, state = rolling_update(
+                    model, rolling_config, state, context, robot_state, delta, fop_obs
+                )
+                return actions, state, out
+
+            # The last piece's carry becomes the context; its token stream has no output to
+            # reuse, so only the pieces before it donate the carry.
+            return jax.jit(tick, donate_argnums=(1, 3) if i < last else 3)
+
+        def make_only(i):
+            def only(params, carry, obs):
+                return advance(nnx.merge(graphdef, params), i, carry, obs)
+
+            return jax.jit(only, donate_argnums=1 if i < last else ())
+
+        self._ticks = [make_tick(i) for i in range(len(self.pieces))]
+        self._only = [make_only(i) for i in range(len(self.pieces))]
+
+    def piece_tick(self, i: int):
+        return self._ticks[i]
+
+    def piece_only(self, i: int):
+        return self._only[i]
+
+    def init_state(self, rng, batch: int, robot_state=None):
+        return self.policy.init_state(rng, batch, robot_state)
