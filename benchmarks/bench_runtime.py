@@ -1,0 +1,130 @@
+"""The asynchronous runtime at pi0.5 size: threads against interleaved, side by side, at 100 Hz.
+
+Random bf16 weights at openpi's real sizes (gemma_2b + gemma_300m expert + SigLIP So400m/14,
+offset conditioning), 3 cameras, 200 text tokens, K = 10 slots of h = 1, batch 1, on the host's
+monotonic clock. A simulated camera delivers a new observation (cycling through a few random
+ones already on the device) at --camera-hz, stamped when it is handed to the loop; the action
+loop runs --ticks ticks at --control-hz (`ravel_jax.runtime.run_fixed_rate`).
+
+Designs (DESIGN.md section 4): "threads" (a context worker thread encodes the newest observation
+in one call while the loop steps) and "interleaved P" (the prefill in P pieces, one piece plus
+one rolling step per tick in one jitted call; a context every P ticks).
+
+Reported per design: observation age P50 / P95 (paper appendix: dispatch time minus the source
+observation's receipt time), achieved control rate, tick duration P50 / P95 / max, tick jitter
+(standard deviation of the interval between dispatches, and P95 of how late ticks start after
+their slot), deadline misses, skipped slots, held ticks and contexts published. Goal: 100 Hz with
+age P95 <= 30 ms and no miss in 10,000 ticks. Each design first runs --warmup ticks (compiling
+everything) on a throwaway loop. Prints a table and, with --results, appends it with card, date
+and commit (env RAVEL_COMMIT) to a Markdown file. Needs jax, flax and numpy only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+
+import jax
+from bench_rolling import card_name, random_observation, random_params
+from flax import nnx
+
+from ravel_jax.config import Pi0Config, fixture_config
+from ravel_jax.rolling import RollingConfig
+from ravel_jax.runtime import ActionLoop, MonotonicClock, RuntimeConfig, RuntimeKernels, run_fixed_rate
+
+
+def run_design(kernels, config: RuntimeConfig, frames, ticks: int, camera_hz: float):
+    """One loop over `ticks` ticks; returns (timing summary, skipped slots, contexts published)."""
+    clock = MonotonicClock()
+    loop = ActionLoop(kernels, config, clock=clock)
+    loop.observe(frames[0])
+    loop.start()
+    camera = {"next": clock.now(), "count": 1}
+    published = {"seq": -1, "count": 0}
+
+    def before_tick(k, slot):
+        if slot >= camera["next"]:
+            loop.observe(frames[camera["count"] % len(frames)])
+            camera["count"] += 1
+            camera["next"] += 1.0 / camera_hz
+        latest = loop.contexts.latest()
+        if latest.obs_seq != published["seq"]:
+            published["seq"] = latest.obs_seq
+            published["count"] += 1
+
+    try:
+        run = run_fixed_rate(loop, ticks, before_tick)
+    finally:
+        loop.close()
+    return loop.timing.summary(), run.skipped, published["count"]
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ticks", type=int, default=10_000)
+    parser.add_argument("--warmup", type=int, default=300)
+    parser.add_argument("--control-hz", type=float, default=100.0)
+    parser.add_argument("--camera-hz", type=float, default=100.0)
+    parser.add_argument("--pieces", type=int, nargs="+", default=[1, 2, 3], help="interleaved splits")
+    parser.add_argument("--text-tokens", type=int, default=200)
+    parser.add_argument("--frames", type=int, default=4, help="distinct observations cycled")
+    parser.add_argument("--max-offset", type=int, default=1000, help="hold past this many steps")
+    parser.add_argument("--results", help="Markdown file to append the table to")
+    parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
+    args = parser.parse_args(argv)
+
+    rolling_config = RollingConfig(10, 1)
+    if args.small:
+        model_config = fixture_config(offset_conditioning=True, action_horizon=rolling_config.horizon)
+    else:
+        model_config = Pi0Config(
+            pi05=True,
+            action_horizon=rolling_config.horizon,
+            max_token_len=args.text_tokens,
+            offset_conditioning=True,
+        )
+    graphdef, params = random_params(model_config, seed=0)
+    model = nnx.merge(graphdef, params)
+    frames = [random_observation(model_config, seed) for seed in range(args.frames)]
+    designs = [("threads", 1)] + [("interleaved", p) for p in args.pieces]
+    rows = []
+    for design, pieces in designs:
+        kernels = RuntimeKernels(model, rolling_config, pieces)
+        config = RuntimeConfig(control_hz=args.control_hz, max_offset=args.max_offset, design=design)
+        run_design(kernels, config, frames, args.warmup, args.camera_hz)
+        summary, skipped, contexts = run_design(kernels, config, frames, args.ticks, args.camera_hz)
+        name = design if design == "threads" else f"interleaved {len(kernels.pieces)}"
+        rows.append((name, summary, skipped, contexts))
+        print(f"{name}: {summary}, skipped {skipped}, contexts {contexts}", flush=True)
+
+    card = card_name()
+    commit = os.environ.get("RAVEL_COMMIT", "unknown")
+    date = datetime.date.today().isoformat()
+    size = "fixture size (smoke run)" if args.small else "pi0.5 size, bf16"
+    header = (
+        f"\n### Async runtime, threads vs interleaved, {size}\n\n"
+        f"{card}, {date}, commit {commit}; {args.ticks} ticks at {args.control_hz:g} Hz, camera "
+        f"{args.camera_hz:g} Hz, batch 1, 3 cameras, {model_config.max_token_len} text tokens, "
+        f"K={rolling_config.num_slots}, h={rolling_config.actions_per_slot}, jax {jax.__version__}. "
+        "Age: dispatch minus source-observation receipt. Jitter: std of dispatch intervals; late: "
+        "P95 of tick start after its slot. Goal: age P95 <= 30 ms, 0 misses.\n\n"
+        "| design | rate Hz | age P50 ms | age P95 ms | tick P50 ms | tick P95 ms | tick max ms "
+        "| jitter ms | late P95 ms | misses | skipped | held | contexts |\n"
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
+    )
+    lines = [
+        f"| {name} | {s['rate_hz']:.2f} | {s['age_p50']:.2f} | {s['age_p95']:.2f} | "
+        f"{s['tick_p50']:.3f} | {s['tick_p95']:.3f} | {s['tick_max']:.3f} | {s['interval_std']:.3f} | "
+        f"{s['start_late_p95']:.3f} | {s['misses']} | {skipped} | {s['held']} | {contexts} |"
+        for name, s, skipped, contexts in rows
+    ]
+    table = header + "\n".join(lines) + "\n"
+    print(table)
+    if args.results:
+        with open(args.results, "a") as f:
+            f.write(table)
+
+
+if __name__ == "__main__":
+    main()
