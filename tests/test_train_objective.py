@@ -6,10 +6,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import nnx, traverse_util
+from flax import traverse_util
 
-from ravel_jax.config import fixture_config
-from ravel_jax.models.pi0 import model_params
+from ravel_jax.config import FopConfig, fixture_config
+from ravel_jax.models.fop import FopObservation
+from ravel_jax.policy import bundled_checkpoint
 from ravel_jax.observation import Observation
 from ravel_jax.rolling import temporal_offset
 from ravel_jax.training.objective import (
@@ -19,22 +20,27 @@ from ravel_jax.training.objective import (
     profile_times,
     streaming_loss_at,
 )
-from ravel_jax.training.state import ModelBinder
+from ravel_jax.training.checkpoint import initial_params
+from ravel_jax.training.state import ModelBinder, split_params
 
 B, P, K, SLOT, A = 2, 3, 5, 2, 32
 
 
 @pytest.fixture(scope="module")
 def model():
-    config = fixture_config(
-        offset_conditioning=True, dtype="float32", image_keys=("base_0_rgb",)
-    )
-    params = model_params(config.create(nnx.Rngs(0)))
+    config = fixture_config(offset_conditioning=True, dtype="float32", image_keys=("base_0_rgb",))
+    params = initial_params(config, bundled_checkpoint())
     flat = traverse_util.flatten_dict(params, sep="/")
     # The offset MLP's last layer starts at zero; perturb it so the offset changes the output.
     kernel = flat["offset_mlp_out/kernel"]
     flat["offset_mlp_out/kernel"] = 0.5 * jax.random.normal(jax.random.key(7), kernel.shape)
     return ModelBinder(config).bind(traverse_util.unflatten_dict(flat, sep="/"))
+
+
+@pytest.fixture(scope="module")
+def jitted(model):
+    """Jitted prefill and velocity, shared by the tests (one compile each)."""
+    return jax.jit(model.prefill), jax.jit(model.velocity)
 
 
 def _batch(config, mask):
@@ -63,10 +69,10 @@ def test_profile_is_the_rolling_slot_profile():
     np.testing.assert_allclose(times[~is_cold][0], expected, atol=1e-7)
 
 
-def test_offsets_through_vmap_equal_separate_calls(model):
+def test_offsets_through_vmap_equal_separate_calls(model, jitted):
+    prefill, velocity = jitted
     batch = _batch(model.config, np.ones((B, P, K * SLOT), bool))
-    context = jax.jit(model.prefill)(batch.obs)
-    velocity = jax.jit(model.velocity)
+    context = prefill(batch.obs)
     rng = jax.random.split(jax.random.key(5), 2)
     x_t = jax.random.normal(rng[0], batch.actions.shape)
     time = jax.random.uniform(rng[1], (B, P, K * SLOT))
@@ -84,7 +90,7 @@ def test_offsets_through_vmap_equal_separate_calls(model):
     assert np.abs(separate[:, 0] - separate[:, 1]).max() > 1e-3
 
 
-def test_loss_equals_hand_computed_reference(model):
+def test_loss_equals_hand_computed_reference(model, jitted):
     mask = np.ones((B, P, K * SLOT), bool)
     mask[0, 2, 6:] = False  # an offset running past the episode's end
     mask[1, 1, 1:] = False
@@ -95,8 +101,7 @@ def test_loss_equals_hand_computed_reference(model):
     loss_at = jax.jit(lambda b, n, t: streaming_loss_at(model, b, n, t, config))
     loss, aux = loss_at(batch, noise, time)
 
-    prefill = jax.jit(model.prefill)
-    velocity = jax.jit(model.velocity)
+    prefill, velocity = jitted
     a, eps, t = np.asarray(batch.actions), np.asarray(noise), np.asarray(time)
     total, count = 0.0, 0
     for b in range(B):
@@ -124,3 +129,44 @@ def test_wrong_horizon_is_an_error(model):
     config = ObjectiveConfig(num_slots=K, actions_per_slot=1)
     with pytest.raises(ValueError, match="horizon 10"):
         streaming_loss_at(model, batch, batch.actions, jnp.ones((B, P, K * SLOT)), config)
+
+
+def test_fop_offsets_each_see_their_own_observation():
+    fop = FopConfig(layers=(1, 3), widths=(16, 32), depths=(1, 1), image_size=32, num_heads=4)
+    config = fixture_config(offset_conditioning=True, dtype="float32", image_keys=("base_0_rgb",), fop=fop)
+    params = initial_params(config, bundled_checkpoint())
+    trained, _ = split_params(params, "fop")
+    trained = traverse_util.flatten_dict(trained, sep="/")
+    assert len(trained) == 40 and all(path.startswith("fop/") for path in trained)
+    flat = traverse_util.flatten_dict(params, sep="/")
+    flat["fop/adapters/gate"] = jnp.ones_like(flat["fop/adapters/gate"])  # open the zero gates
+    model = ModelBinder(config).bind(traverse_util.unflatten_dict(flat, sep="/"))
+    batch = _batch(config, np.ones((B, P, K * SLOT), bool))
+    keys = jax.random.split(jax.random.key(9), 4)
+    fop_obs = FopObservation(
+        images={"base_0_rgb": jax.random.uniform(keys[0], (B, P, 32, 32, 3), minval=-1, maxval=1)},
+        state=jax.random.normal(keys[1], (B, P, A)),
+    )
+    x_t = jax.random.normal(keys[2], batch.actions.shape)
+    time = jax.random.uniform(keys[3], (B, P, K * SLOT))
+    delta = temporal_offset(batch.offsets, K)
+
+    @jax.jit
+    def both(fop_obs):
+        context = model.prefill(batch.obs)
+        v = offset_velocities(model, context, batch.obs.state, x_t, time, delta, fop_obs)
+        separate = [
+            model.velocity(
+                context, batch.obs.state, x_t[:, j], time[:, j], delta[:, j],
+                fop_obs=jax.tree.map(lambda leaf: leaf[:, j], fop_obs),
+            )
+            for j in range(P)
+        ]
+        return v, jnp.stack(separate, axis=1)
+
+    v, separate = map(np.asarray, both(fop_obs))
+    np.testing.assert_allclose(v, separate, rtol=1e-5, atol=1e-5)
+    swapped = FopObservation(images=fop_obs.images, state=fop_obs.state[:, ::-1])
+    v_swapped = np.asarray(both(swapped)[0])
+    assert np.abs(v_swapped[:, 0] - v[:, 0]).max() > 1e-4  # offset 0 reads its own t_a state
+    np.testing.assert_allclose(v_swapped[:, 1], v[:, 1], rtol=1e-5, atol=1e-5)  # middle unchanged

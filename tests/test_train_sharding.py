@@ -18,9 +18,10 @@ from ravel_jax.training.sharding import fsdp_spec
 WORKER = r"""
 import dataclasses, json
 import jax, jax.numpy as jnp, numpy as np
-from flax import nnx, traverse_util
+from flax import traverse_util
 from ravel_jax.config import fixture_config
-from ravel_jax.models.pi0 import model_params
+from ravel_jax.policy import bundled_checkpoint
+from ravel_jax.training.checkpoint import initial_params
 from ravel_jax.observation import Observation
 from ravel_jax.training import sharding
 from ravel_jax.training.objective import ObjectiveConfig, StreamingBatch
@@ -30,8 +31,10 @@ from ravel_jax.training.step import jit_train_step, make_train_step
 
 assert jax.device_count() == 8, jax.devices()
 config = fixture_config(offset_conditioning=True, dtype="float32", image_keys=("base_0_rgb",))
-params = jax.device_get(model_params(config.create(nnx.Rngs(0))))
-opt_config = OptimizerConfig(peak_lr=1e-3, warmup_steps=1, decay_steps=10)
+params = jax.device_get(initial_params(config, bundled_checkpoint()))
+# A large Adam eps keeps the update a smooth function of the gradient: with eps 1e-8 a leaf
+# whose gradient is ~1e-8 moves by +-lr on the last bit of a reduction's rounding order.
+opt_config = OptimizerConfig(peak_lr=1e-3, warmup_steps=1, decay_steps=10, eps=1e-3)
 optimizer = make_optimizer(opt_config)
 keys = jax.random.split(jax.random.key(1), 3)
 obs = Observation.zeros(config, 8)
@@ -58,6 +61,7 @@ for name, mesh in {"one": sharding.make_mesh(1, jax.devices()[:1]), "eight": sha
     for _ in range(2):
         state, metrics = step(state, sharding.put_batch(batch, mesh))
         losses.append(float(metrics["loss"]))
+        losses.append(float(metrics["grad_norm"]))
     kernel = state.trained["PaliGemma"]["llm"]["layers"]["mlp_1"]["gating_einsum"]
     results[name] = {
         "losses": losses,
@@ -94,7 +98,8 @@ def test_eight_device_step_equals_one_device_step():
     # The big expert kernel [4, 2, 64, 128] really is split 4 ways over fsdp on its largest axis.
     assert "fsdp" in eight["kernel_spec"] and eight["kernel_shard"] == [4, 2, 64, 32]
     assert one["kernel_shard"] == [4, 2, 64, 128]
+    # [loss, grad_norm] of steps 1 and 2.
     np.testing.assert_allclose(eight["losses"], one["losses"], rtol=1e-5)
-    assert one["losses"][1] != one["losses"][0]
+    assert one["losses"][2] != one["losses"][0] and one["losses"][1] > 0
     for path, value in one["trained"].items():
-        np.testing.assert_allclose(np.asarray(eight["trained"][path]), np.asarray(value), atol=2e-6, rtol=1e-5, err_msg=path)
+        np.testing.assert_allclose(np.asarray(eight["trained"][path]), np.asarray(value), atol=1e-6, rtol=1e-5, err_msg=path)

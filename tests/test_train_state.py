@@ -7,11 +7,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import nnx, traverse_util
+from flax import traverse_util
 
 from ravel_jax.config import fixture_config
-from ravel_jax.models.pi0 import model_params
+from ravel_jax.policy import bundled_checkpoint
 from ravel_jax.observation import Observation
+from ravel_jax.training.checkpoint import initial_params
 from ravel_jax.training.objective import ObjectiveConfig, StreamingBatch
 from ravel_jax.training.optimizer import OptimizerConfig, lr_schedule, make_optimizer
 from ravel_jax.training.state import ModelBinder, init_train_state, is_trained, split_params
@@ -27,7 +28,7 @@ def _paths(tree) -> set[str]:
 
 @pytest.fixture(scope="module")
 def params():
-    return model_params(CONFIG.create(nnx.Rngs(0)))
+    return initial_params(CONFIG, bundled_checkpoint())
 
 
 def test_expert_stage_trains_the_expert_and_heads_only(params):

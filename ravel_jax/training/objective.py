@@ -22,11 +22,11 @@ copied nor recomputed per offset.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from ravel_jax.models.fop import FopObservation
 from ravel_jax.models.pi0 import Pi0, PrefixContext
 from ravel_jax.observation import Observation
 from ravel_jax.rolling import RollingConfig, temporal_offset
@@ -77,7 +77,7 @@ class StreamingBatch:
     actions: Array
     action_mask: Array
     offsets: Array
-    fop_obs: Any = None
+    fop_obs: FopObservation | None = None
 
 
 def profile_times(rng: Array, config: ObjectiveConfig, batch: int, num_offsets: int) -> Array:
@@ -96,7 +96,7 @@ def offset_velocities(
     x_t: Array,
     time: Array,
     delta: Array | None,
-    fop_obs: Any = None,
+    fop_obs: FopObservation | None = None,
 ) -> Array:
     """P action-expert passes against one shared prefix context, vmapped over the offset axis.
 

@@ -1,0 +1,166 @@
+"""Streaming-aligned training throughput at full pi0.5 size: samples/s and peak memory, P = 1
+against P = 4 offsets per example, up to the largest batch that fits.
+
+Random weights at openpi's sizes (PaliGemma gemma_2b + gemma_300m expert + SigLIP So400m/14),
+3 cameras, 200 text tokens, K = 10 slots of h = 1 (LIBERO's H = 10), 32-dim actions, bf16
+compute; the VLM frozen (bf16, no optimizer state), the expert and heads trained (f32 master
+weights, AdamW). One device. For each P and batch size (ascending; a batch stops the sweep for
+its P when XLA says it needs more memory than the device has): the compiled step's memory
+(XLA memory analysis: arguments + temporaries), the device's peak bytes in use so far, the median
+step time over `--steps` steps after 2 warm-up steps, samples/s and offset-samples/s (B * P /
+s). Prints a table and, with --results, appends it with card, date and commit (env RAVEL_COMMIT)
+to a Markdown file.
+
+    python3 benchmarks/bench_train.py --results benchmarks/RESULTS.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ravel_jax.config import Pi0Config, fixture_config
+from ravel_jax.models.pi0 import param_shapes
+from ravel_jax.observation import Observation
+from ravel_jax.training.objective import ObjectiveConfig, StreamingBatch
+from ravel_jax.training.optimizer import OptimizerConfig, lr_schedule, make_optimizer
+from ravel_jax.training.state import ModelBinder, init_train_state
+from ravel_jax.training.step import make_train_step
+
+GIB = 2**30
+
+
+def random_state(config: Pi0Config, optimizer, seed: int):
+    """A step-0 TrainState with N(0, 0.02) weights, made on the device in one jit."""
+    shapes = param_shapes(config)
+
+    @jax.jit
+    def make():
+        leaves, treedef = jax.tree.flatten(shapes)
+        keys = jax.random.split(jax.random.key(seed), len(leaves))
+        params = jax.tree.unflatten(
+            treedef,
+            [0.02 * jax.random.normal(k, leaf.shape, jnp.float32) for k, leaf in zip(keys, leaves)],
+        )
+        return init_train_state(params, optimizer, frozen_dtype=jnp.bfloat16)
+
+    return make()
+
+
+def random_batch(config: Pi0Config, batch: int, offsets: int, seed: int) -> StreamingBatch:
+    rng = np.random.default_rng(seed)
+    size = config.vision.image_size
+    obs = Observation(
+        images={
+            key: jnp.asarray(rng.uniform(-1, 1, (batch, size, size, 3)), jnp.float32)
+            for key in config.image_keys
+        },
+        image_masks={key: jnp.ones((batch,), jnp.bool_) for key in config.image_keys},
+        state=jnp.asarray(rng.normal(size=(batch, config.action_dim)), jnp.float32),
+        tokenized_prompt=jnp.asarray(rng.integers(0, 1000, (batch, config.max_token_len)), jnp.int32),
+        tokenized_prompt_mask=jnp.ones((batch, config.max_token_len), jnp.bool_),
+    )
+    horizon = config.action_horizon
+    return StreamingBatch(
+        obs=obs,
+        actions=jnp.asarray(rng.normal(size=(batch, offsets, horizon, config.action_dim)), jnp.float32),
+        action_mask=jnp.ones((batch, offsets, horizon), jnp.bool_),
+        offsets=jnp.asarray(rng.integers(0, 10, (batch, offsets)), jnp.int32),
+    )
+
+
+def device_limit_bytes() -> int | None:
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("bytes_limit")
+
+
+def peak_bytes() -> float:
+    stats = jax.devices()[0].memory_stats() or {}
+    return float(stats.get("peak_bytes_in_use", float("nan")))
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batches", default="32,64,128,192,256", help="batch sizes, ascending")
+    parser.add_argument("--offsets", default="1,4", help="offsets per example P")
+    parser.add_argument("--steps", type=int, default=10, help="timed steps per configuration")
+    parser.add_argument("--results", help="Markdown file to append the table to")
+    parser.add_argument("--tiny", action="store_true", help="the fixture-size model (a CPU smoke run)")
+    args = parser.parse_args(argv)
+    batches = [int(b) for b in args.batches.split(",")]
+    offset_counts = [int(p) for p in args.offsets.split(",")]
+
+    config = Pi0Config(pi05=True, action_horizon=10, max_token_len=200, offset_conditioning=True)
+    if args.tiny:
+        config = fixture_config(offset_conditioning=True)
+    objective = ObjectiveConfig(num_slots=10, actions_per_slot=1)
+    opt_config = OptimizerConfig(peak_lr=5e-5, warmup_steps=100, decay_steps=5000)
+    optimizer = make_optimizer(opt_config)
+    step = jax.jit(
+        make_train_step(ModelBinder(config), objective, optimizer, lr_schedule(opt_config)),
+        donate_argnums=0,
+    )
+    state = random_state(config, optimizer, 0)
+    trained = sum(x.size for x in jax.tree.leaves(state.trained))
+    frozen = sum(x.size for x in jax.tree.leaves(state.frozen))
+    limit = device_limit_bytes()
+    print(f"trained params {trained / 1e6:.1f} M (f32), frozen {frozen / 1e6:.1f} M (bf16), device limit {limit}")
+
+    rows = []
+    for p in offset_counts:
+        for b in batches:
+            batch = random_batch(config, b, p, seed=b * 10 + p)
+            compiled = step.lower(state, batch).compile()
+            memory = compiled.memory_analysis()
+            need = memory.argument_size_in_bytes + memory.temp_size_in_bytes + memory.output_size_in_bytes - memory.alias_size_in_bytes
+            if limit is not None and need > limit:
+                print(f"P={p} B={b}: needs {need / GIB:.1f} GiB > {limit / GIB:.1f} GiB, stopping P={p}")
+                break
+            times = []
+            for i in range(2 + args.steps):
+                start = time.perf_counter()
+                state, metrics = compiled(state, batch)
+                jax.block_until_ready(metrics["loss"])
+                if i >= 2:
+                    times.append(time.perf_counter() - start)
+            median = statistics.median(times)
+            rows.append((p, b, median * 1e3, b / median, b * p / median, need / GIB, peak_bytes() / GIB))
+            print(f"P={p} B={b}: {median * 1e3:.1f} ms/step, {b / median:.1f} samples/s, loss {float(metrics['loss']):.3f}")
+
+    card = jax.devices()[0].device_kind
+    commit = os.environ.get("RAVEL_COMMIT", "unknown")
+    date = datetime.date.today().isoformat()
+    by_key = {(r[0], r[1]): r[2] for r in rows}
+    header = (
+        f"\n### Streaming-aligned training throughput, pi0.5 size, VLM frozen\n\n"
+        f"{card}, {date}, commit {commit}; jax {jax.__version__}; 3 cameras, 200 text tokens, "
+        f"K=10, h=1; trained {trained / 1e6:.0f} M f32, frozen {frozen / 1e6:.0f} M bf16; median of "
+        f"{args.steps} steps. step memory: XLA memory analysis (args + temps + outputs - aliased); "
+        "peak: device peak bytes in use so far in this process. P4/P1: step time of P = 4 over "
+        "P = 1 at the same batch.\n\n"
+        "| P | batch | ms/step | samples/s | offset-samples/s | step memory GiB | peak GiB | P4/P1 |\n"
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
+    )
+    lines = []
+    for p, b, ms, sps, osps, need, peak in rows:
+        ratio = ms / by_key[(1, b)] if p != 1 and (1, b) in by_key else None
+        lines.append(
+            f"| {p} | {b} | {ms:.1f} | {sps:.1f} | {osps:.1f} | {need:.1f} | {peak:.1f} | "
+            + (f"{ratio:.2f} |" if ratio is not None else " |")
+        )
+    table = header + "\n".join(lines) + "\n"
+    print(table)
+    if args.results:
+        with open(args.results, "a") as file:
+            file.write(table)
+
+
+if __name__ == "__main__":
+    main()
