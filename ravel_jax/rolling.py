@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from ravel_jax.models.layer_list import to_serving_layout
+from ravel_jax.models.serving import to_serving_layout
 from ravel_jax.models.pi0 import Pi0, PrefixContext
 
 Array = jax.Array
@@ -189,9 +189,9 @@ class RollingPolicy:
     """
 
     def __init__(self, model: Pi0, config: RollingConfig, layout: str = "serving"):
-        """`layout`: "serving" runs the layers as straight-line code over per-layer weight copies
-        (`ravel_jax.models.layer_list`; the fast path on GPU, at the cost of a second copy of the
-        layer weights while the caller keeps `model`); "stacked" scans the model's own arrays."""
+        """`layout`: "serving" fuses the projection weights and unrolls the layers
+        (`ravel_jax.models.serving`; holds a second copy of the attention and MLP weights while
+        the caller keeps `model`); "stacked" runs the model's own arrays as a scan."""
         if layout not in ("serving", "stacked"):
             raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
         if layout == "serving":

@@ -131,7 +131,7 @@ class Attention(nnx.Module):
     def _project(self, i: int, x: Array) -> tuple[Array, Array, Array]:
         """q [B, T, N, H], k and v [B, T, K, H] of expert i's tokens x [B, T, D].
 
-        In the serving layout (`ravel_jax.models.layer_list`) the three projections are one
+        In the serving layout (`ravel_jax.models.serving`) the three projections are one
         matrix `qkv_proj` [D, (N + 2K) H]; in openpi's layout they are `q_einsum` [N, D, H] and
         `kv_einsum` [2, K, D, H].
         """
@@ -204,7 +204,7 @@ class Attention(nnx.Module):
 class FeedForward(nnx.Module):
     """GeGLU MLP: gelu_tanh(x W[0]) * (x W[1]) then `linear`; gating_einsum [2, D, F].
 
-    In the serving layout (`ravel_jax.models.layer_list`) the two branches are one matrix
+    In the serving layout (`ravel_jax.models.serving`) the two branches are one matrix
     `gate_up` [D, 2F] ([gate | up]), read by one GEMM.
     """
 
@@ -302,6 +302,8 @@ class Gemma(nnx.Module):
             setattr(self, f"final_norm{suffix}", make_norm(c.width, adaptive, c.width, rngs))
         self.depth = configs[0].depth
         self.dtype = dtype
+        # Straight-line layers instead of a scan (the serving layout, ravel_jax.models.serving).
+        self.unroll = False
 
     def embed(self, tokens: Array) -> Array:
         return self.embedder(tokens, self.dtype)
@@ -342,7 +344,7 @@ class Gemma(nnx.Module):
         if adapters:
             xs, kv = self._scan_with_adapters(body, xs, cache, adapters, remat)
         else:
-            xs, kv = scan_layers(self.layers, body, xs, cache, remat=remat)
+            xs, kv = scan_layers(self.layers, body, xs, cache, remat=remat, unroll=self.unroll)
         outs = []
         for i, x in enumerate(xs):
             if x is None:
@@ -362,7 +364,9 @@ class Gemma(nnx.Module):
         after = dict(adapters)
         kvs, start = [], 0
         for stop in sorted({*(layer + 1 for layer in layers), self.depth}):
-            xs, kv = scan_layer_range(self.layers, body, xs, cache, start, stop, remat=remat)
+            xs, kv = scan_layer_range(
+                self.layers, body, xs, cache, start, stop, remat=remat, unroll=self.unroll
+            )
             kvs.append(kv)
             if stop - 1 in after:
                 xs = [xs[0], after[stop - 1](xs[1]), *xs[2:]]

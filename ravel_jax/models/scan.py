@@ -6,8 +6,8 @@ loop does not. A layer module here holds the stacked parameters; `scan_layers` s
 graph and state, scans over the state's leading axis and merges one slice back into a module for
 each step, so the layer's `__call__` sees the parameters of one layer. `scan_layer_range`
 scans a sub-range of the layers, to run a stack in segments; `take_layers` cuts one layer (or a
-sub-range) out of a stack. Both also run a `LayerList` (the serving layout of
-`ravel_jax.models.layer_list`), as straight-line code over its per-layer modules.
+sub-range) out of a stack. Both take `unroll=True` to emit the layers as
+straight-line code (the serving layout, `ravel_jax.models.serving`).
 """
 
 from __future__ import annotations
@@ -17,8 +17,6 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 from flax import nnx
-
-from ravel_jax.models.layer_list import LayerList, run_unrolled
 
 
 def _maybe_remat(body, remat: bool):
@@ -32,6 +30,7 @@ def scan_layers(
     xs: Any = None,
     *,
     remat: bool = False,
+    unroll: bool = False,
 ) -> tuple[Any, Any]:
     """`lax.scan` of `body(layer, carry, x) -> (carry, y)` over the layers of `layer_stack`.
 
@@ -41,9 +40,8 @@ def scan_layers(
       carry: the scan carry (e.g. the residual streams).
       xs: per-layer inputs with the layer axis first (e.g. one layer's KV cache), or None.
       remat: rematerialise each layer in the backward pass (saves activation memory in training).
+      unroll: emit every layer as straight-line code instead of a loop.
     """
-    if isinstance(layer_stack, LayerList):
-        return run_unrolled(layer_stack, _maybe_remat(body, remat), carry, xs)
     graphdef, state = nnx.split(layer_stack)
 
     def step(carry, inputs):
@@ -51,7 +49,7 @@ def scan_layers(
         return body(nnx.merge(graphdef, layer_state), carry, x)
 
     step = _maybe_remat(step, remat)
-    return jax.lax.scan(step, carry, (state, xs))
+    return jax.lax.scan(step, carry, (state, xs), unroll=unroll)
 
 
 def scan_layer_range(
@@ -63,6 +61,7 @@ def scan_layer_range(
     stop: int,
     *,
     remat: bool = False,
+    unroll: bool = False,
 ) -> tuple[Any, Any]:
     """`scan_layers` over layers start..stop-1 of `layer_stack` (and of `xs`) only.
 
@@ -71,12 +70,6 @@ def scan_layer_range(
     XLA inlines a one-step loop, and without the barrier would fuse that layer with its
     neighbours and round differently from the same layer inside a longer scan.
     """
-    if isinstance(layer_stack, LayerList):
-        sub = LayerList(list(layer_stack.layers[start:stop]))
-        sub_xs = None if xs is None else jax.tree.map(lambda leaf: leaf[start:stop], xs)
-        carry = jax.lax.optimization_barrier(carry)
-        carry, ys = run_unrolled(sub, _maybe_remat(body, remat), carry, sub_xs)
-        return jax.lax.optimization_barrier(carry), ys
     graphdef, state = nnx.split(layer_stack)
 
     def step(carry, index):
@@ -88,7 +81,7 @@ def scan_layer_range(
 
     step = _maybe_remat(step, remat)
     carry = jax.lax.optimization_barrier(carry)
-    carry, ys = jax.lax.scan(step, carry, jnp.arange(start, stop))
+    carry, ys = jax.lax.scan(step, carry, jnp.arange(start, stop), unroll=unroll)
     return jax.lax.optimization_barrier(carry), ys
 
 

@@ -1,4 +1,4 @@
-"""The serving layout (one module per layer) computes what the stacked checkpoint layout does."""
+"""The serving layout (fused projections, unrolled layers) computes what openpi's layout does."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +7,7 @@ import pytest
 from flax import nnx
 
 from ravel_jax.config import fixture_config
-from ravel_jax.models.layer_list import LayerList, to_serving_layout
+from ravel_jax.models.serving import to_serving_layout
 from ravel_jax.models.pi0 import model_params
 from ravel_jax.observation import Observation
 
@@ -40,8 +40,7 @@ def test_serving_layout_matches_stacked(model):
     obs = observation(model.config)
     stacked = outputs(model, obs)
     serving_model = to_serving_layout(nnx.merge(*nnx.split(model)))
-    assert isinstance(serving_model.PaliGemma.llm.layers, LayerList)
-    assert len(serving_model.PaliGemma.img.Transformer.encoderblock) == model.config.vision.depth
+    assert serving_model.PaliGemma.llm.unroll and not model.PaliGemma.llm.unroll
     for a, b in zip(stacked, outputs(serving_model, obs)):
         np.testing.assert_allclose(a, b, rtol=0, atol=2e-5)
 
@@ -50,10 +49,10 @@ def test_serving_layout_holds_the_same_weights_rearranged(model):
     serving = to_serving_layout(nnx.merge(*nnx.split(model)))
     count = lambda m: sum(int(np.prod(x.shape)) for x in jax.tree.leaves(model_params(m)))
     assert count(serving) == count(model)
-    layer0 = serving.PaliGemma.llm.layers.layers[0]
+    layers = serving.PaliGemma.llm.layers
     q = np.asarray(model.PaliGemma.llm.layers.attn.q_einsum_1.w[0])  # [N, D, H]
-    fused = np.asarray(layer0.attn.qkv_proj_1.w)  # [D, (N + 2K) H]
+    fused = np.asarray(layers.attn.qkv_proj_1.w[0])  # [D, (N + 2K) H]
     n, d, h = q.shape
     np.testing.assert_array_equal(fused[:, : n * h].reshape(d, n, h), q.transpose(1, 0, 2))
     gating = np.asarray(model.PaliGemma.llm.layers.mlp.gating_einsum[0])  # [2, D, F]
-    np.testing.assert_array_equal(np.asarray(layer0.mlp.gate_up), np.concatenate([gating[0], gating[1]], 1))
+    np.testing.assert_array_equal(np.asarray(layers.mlp.gate_up[0]), np.concatenate([gating[0], gating[1]], 1))

@@ -1,0 +1,74 @@
+"""The serving layout: the same weights arranged for batch-1 latency on a GPU.
+
+Checkpoints, training and the openpi fixtures use openpi's layout, run as a `lax.scan` over
+stacked layers. The GPU profile of a rolling step in that form (benchmarks/RESULTS.md) showed
+per-layer weight transposes for the q and kv einsums, separate GEMMs for q / kv and for the two
+MLP branches, and a loop whose every iteration syncs with the host. `to_serving_layout` keeps the
+layers stacked (few arguments per call: per-argument dispatch cost dominated a layout with one
+array per layer) but
+
+- fuses q and kv into one [L, D, (N + 2K) H] matrix `qkv_proj` and the MLP branches into one
+  [L, D, 2F] matrix `gate_up`, each read by one plain GEMM with no transpose in the program;
+- runs the layer stack unrolled (straight-line code, no loop to sync on).
+
+The layer `__call__` is the same code; `Attention._project` and `FeedForward` read the fused
+matrices when present. One way: parameter paths change, so keep the checkpoint-layout model
+for saving.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax.numpy as jnp
+from flax import nnx
+
+
+class Weight(nnx.Module):
+    """A bare weight `w` (the fused q/k/v projection)."""
+
+    def __init__(self, w):
+        self.w = nnx.Param(w)
+
+
+def fuse_projections(layers: nnx.Module) -> nnx.Module:
+    """Rearranges a stacked Gemma `Layers` module for serving, in place, and returns it.
+
+    Per expert: q_einsum [L, N, D, H] and kv_einsum [L, 2, K, D, H] become qkv_proj
+    [L, D, (N + 2K) H] (columns: q heads, then k, then v); gating_einsum [L, 2, D, F] becomes
+    gate_up [L, D, 2F] (columns: gate, then up).
+    """
+    attn = layers.attn
+    for i in range(attn.num_experts):
+        suffix = "" if i == 0 else f"_{i}"
+        q = getattr(attn, f"q_einsum{suffix}").w[...]
+        kv = getattr(attn, f"kv_einsum{suffix}").w[...]
+        depth, _, width, _ = q.shape
+        qkv = jnp.concatenate(
+            [
+                q.transpose(0, 2, 1, 3).reshape(depth, width, -1),
+                kv.transpose(0, 3, 1, 2, 4).reshape(depth, width, -1),
+            ],
+            axis=2,
+        )
+        delattr(attn, f"q_einsum{suffix}")
+        delattr(attn, f"kv_einsum{suffix}")
+        setattr(attn, f"qkv_proj{suffix}", Weight(qkv))
+        mlp = getattr(layers, f"mlp{suffix}")
+        gating = mlp.gating_einsum[...]
+        mlp.gate_up = nnx.Param(gating.transpose(0, 2, 1, 3).reshape(depth, width, -1))
+        del mlp.gating_einsum
+    return layers
+
+
+def to_serving_layout(model) -> Any:
+    """Puts a Pi0's Gemma in the serving layout, in place, and returns the model.
+
+    The fused matrices are new arrays; the model holds the q / kv / gating weights twice only
+    until the caller drops the checkpoint-layout arrays it replaced.
+    """
+    llm = model.PaliGemma.llm
+    if not llm.unroll:
+        fuse_projections(llm.layers)
+        llm.unroll = True
+    return model
