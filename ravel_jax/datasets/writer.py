@@ -32,8 +32,11 @@ from ravel_jax.errors import DatasetError
 
 def write_dataset(root: str | pathlib.Path, episodes: Iterable[dict], *, fps: int,
                   robot_type: str | None = None, episodes_per_file: int = 1000,
-                  overwrite: bool = False, progress: bool = True) -> pathlib.Path:
+                  overwrite: bool = False, progress: bool = True,
+                  total: int | None = None) -> pathlib.Path:
     """Write `episodes` (see the module docstring) under `root`; returns `root`.
+
+    `total` (the number of episodes, if known) sizes the progress bar.
 
     Raises DatasetError if `root` exists and `overwrite` is False, if no episode is given, or
     if an episode's arrays do not match the first episode's feature shapes.
@@ -48,7 +51,8 @@ def write_dataset(root: str | pathlib.Path, episodes: Iterable[dict], *, fps: in
     staging = pathlib.Path(tempfile.mkdtemp(prefix=f".{root.name}.", dir=root.parent))
     try:
         _Writer(staging, fps, robot_type, episodes_per_file).write(
-            tqdm(episodes, desc=f"writing {root.name}", unit="episode", disable=not progress))
+            tqdm(episodes, desc=f"writing {root.name}", unit="episode", total=total,
+                 disable=not progress))
         if root.exists():
             shutil.rmtree(root)
         staging.rename(root)
