@@ -110,7 +110,7 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=200)
     parser.add_argument("--prefill-repeats", type=int, default=50)
     parser.add_argument("--label", default="", help="names this run's variant (flags)")
-    parser.add_argument("--layout", choices=["serving", "stacked"], default="serving")
+    parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
     parser.add_argument("--results", help="Markdown file to append the table to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--rows", help="comma-separated subset of rows to measure (default: all)")

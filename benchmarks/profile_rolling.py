@@ -66,7 +66,7 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--top", type=int, default=12)
-    parser.add_argument("--layout", choices=["serving", "stacked"], default="serving")
+    parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
     args = parser.parse_args(argv)
 
     config = Pi0Config(pi05=True, action_horizon=10, offset_conditioning=True)

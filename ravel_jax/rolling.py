@@ -188,10 +188,12 @@ class RollingPolicy:
     None for one without.
     """
 
-    def __init__(self, model: Pi0, config: RollingConfig, layout: str = "serving"):
-        """`layout`: "serving" fuses the projection weights and unrolls the layers
-        (`ravel_jax.models.serving`; holds a second copy of the attention and MLP weights while
-        the caller keeps `model`); "stacked" runs the model's own arrays as a scan."""
+    def __init__(self, model: Pi0, config: RollingConfig, layout: str = "stacked"):
+        """`layout`: "stacked" runs the model's own arrays as a layer scan (openpi's numerics;
+        the fastest rolling step measured so far, benchmarks/RESULTS.md); "serving" fuses the
+        projection weights and unrolls the layers (`ravel_jax.models.serving`; it holds a second
+        copy of the attention and MLP weights while the caller keeps `model`, and has not yet
+        been timed on a GPU in this form)."""
         if layout not in ("serving", "stacked"):
             raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
         if layout == "serving":
