@@ -12,32 +12,20 @@ import time
 
 import numpy as np
 
+from eval.policy_args import add_policy_arguments, load_policy_from_args
+
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="ravel-sample", description=__doc__.splitlines()[0])
-    parser.add_argument("checkpoint", nargs="?", help="openpi checkpoint dir (default: bundled)")
-    parser.add_argument("--tokenizer", help="SentencePiece model (default: the bundled stand-in)")
-    parser.add_argument("--asset-id")
-    parser.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
-    parser.add_argument("--action-horizon", type=int)
-    parser.add_argument("--max-token-len", type=int)
+    add_policy_arguments(parser)
     parser.add_argument("--prompt", default="pick up the red cube")
     parser.add_argument("--steps", type=int, default=10, help="Euler steps")
     parser.add_argument("--repeats", type=int, default=5, help="warm calls to time")
     args = parser.parse_args(argv)
 
-    from ravel_jax.policy import load_policy
 
     start = time.perf_counter()
-    policy = load_policy(
-        args.checkpoint,
-        tokenizer=args.tokenizer,
-        asset_id=args.asset_id,
-        dtype=args.dtype,
-        action_horizon=args.action_horizon,
-        max_token_len=args.max_token_len,
-        num_steps=args.steps,
-    )
+    policy = load_policy_from_args(args, num_steps=args.steps)
     load_s = time.perf_counter() - start
     config = policy.model.config
     rng = np.random.default_rng(0)

@@ -12,15 +12,12 @@ from __future__ import annotations
 import argparse
 import logging
 
+from eval.policy_args import add_policy_arguments, load_policy_from_args
+
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="ravel-serve", description=__doc__.splitlines()[0])
-    parser.add_argument("checkpoint", nargs="?", help="openpi checkpoint dir (default: bundled)")
-    parser.add_argument("--tokenizer", help="SentencePiece model (default: the bundled stand-in)")
-    parser.add_argument("--asset-id")
-    parser.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
-    parser.add_argument("--action-horizon", type=int)
-    parser.add_argument("--max-token-len", type=int)
+    add_policy_arguments(parser)
     parser.add_argument("--mode", choices=["sync", "rolling"], default="sync")
     parser.add_argument("--design", choices=["threads", "interleaved"], default="threads")
     parser.add_argument("--pieces", type=int, default=4, help="interleaved: prefill pieces")
@@ -37,18 +34,10 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
-    from ravel_jax.policy import load_policy
     from ravel_jax.runtime import RuntimeConfig
     from ravel_jax.serving import policy_server
 
-    policy = load_policy(
-        args.checkpoint,
-        tokenizer=args.tokenizer,
-        asset_id=args.asset_id,
-        dtype=args.dtype,
-        action_horizon=args.action_horizon,
-        max_token_len=args.max_token_len,
-    )
+    policy = load_policy_from_args(args)
     runtime_config = RuntimeConfig(
         control_hz=args.control_hz,
         delta0=args.delta0,

@@ -1,0 +1,29 @@
+"""The checkpoint arguments shared by the programs that load a policy (`ravel-sample`, `ravel-serve`)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("checkpoint", nargs="?", help="openpi checkpoint dir (default: bundled)")
+    parser.add_argument("--tokenizer", help="SentencePiece model (default: the bundled stand-in)")
+    parser.add_argument("--asset-id")
+    parser.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
+    parser.add_argument("--action-horizon", type=int)
+    parser.add_argument("--max-token-len", type=int)
+
+
+def load_policy_from_args(args: argparse.Namespace, **kwargs):
+    """`ravel_jax.load_policy` with the arguments `add_policy_arguments` defined."""
+    from ravel_jax.policy import load_policy
+
+    return load_policy(
+        args.checkpoint,
+        tokenizer=args.tokenizer,
+        asset_id=args.asset_id,
+        dtype=args.dtype,
+        action_horizon=args.action_horizon,
+        max_token_len=args.max_token_len,
+        **kwargs,
+    )
