@@ -11,7 +11,9 @@ step time over `--steps` steps after 2 warm-up steps, samples/s and offset-sampl
 s). Prints a table and, with --results, appends it with card, date and commit (env RAVEL_COMMIT)
 to a Markdown file.
 
-    python3 benchmarks/bench_train.py --results benchmarks/RESULTS.md
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 python3 benchmarks/bench_train.py --results benchmarks/RESULTS.md
+
+An execution that runs out of device memory (RESOURCE_EXHAUSTED) also ends its P's sweep.
 """
 
 from __future__ import annotations
@@ -64,13 +66,17 @@ def random_batch(config: Pi0Config, batch: int, offsets: int, seed: int) -> Stre
         },
         image_masks={key: jnp.ones((batch,), jnp.bool_) for key in config.image_keys},
         state=jnp.asarray(rng.normal(size=(batch, config.action_dim)), jnp.float32),
-        tokenized_prompt=jnp.asarray(rng.integers(0, 1000, (batch, config.max_token_len)), jnp.int32),
+        tokenized_prompt=jnp.asarray(
+            rng.integers(0, 1000, (batch, config.max_token_len)), jnp.int32
+        ),
         tokenized_prompt_mask=jnp.ones((batch, config.max_token_len), jnp.bool_),
     )
     horizon = config.action_horizon
     return StreamingBatch(
         obs=obs,
-        actions=jnp.asarray(rng.normal(size=(batch, offsets, horizon, config.action_dim)), jnp.float32),
+        actions=jnp.asarray(
+            rng.normal(size=(batch, offsets, horizon, config.action_dim)), jnp.float32
+        ),
         action_mask=jnp.ones((batch, offsets, horizon), jnp.bool_),
         offsets=jnp.asarray(rng.integers(0, 10, (batch, offsets)), jnp.int32),
     )
@@ -86,20 +92,27 @@ def peak_bytes() -> float:
     return float(stats.get("peak_bytes_in_use", float("nan")))
 
 
+def out_of_memory(error: Exception) -> bool:
+    return "RESOURCE_EXHAUSTED" in str(error) or "Out of memory" in str(error)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batches", default="32,64,128,192,256", help="batch sizes, ascending")
     parser.add_argument("--offsets", default="1,4", help="offsets per example P")
     parser.add_argument("--steps", type=int, default=10, help="timed steps per configuration")
     parser.add_argument("--results", help="Markdown file to append the table to")
-    parser.add_argument("--tiny", action="store_true", help="the fixture-size model (a CPU smoke run)")
+    parser.add_argument(
+        "--tiny", action="store_true", help="the fixture-size model (a CPU smoke run)"
+    )
     args = parser.parse_args(argv)
     batches = [int(b) for b in args.batches.split(",")]
     offset_counts = [int(p) for p in args.offsets.split(",")]
 
     config = Pi0Config(pi05=True, action_horizon=10, max_token_len=200, offset_conditioning=True)
+    model_label = "pi0.5 size"
     if args.tiny:
-        config = fixture_config(offset_conditioning=True)
+        config, model_label = fixture_config(offset_conditioning=True), "fixture size (smoke run)"
     objective = ObjectiveConfig(num_slots=10, actions_per_slot=1)
     opt_config = OptimizerConfig(peak_lr=5e-5, warmup_steps=100, decay_steps=5000)
     optimizer = make_optimizer(opt_config)
@@ -111,37 +124,54 @@ def main(argv=None) -> None:
     trained = sum(x.size for x in jax.tree.leaves(state.trained))
     frozen = sum(x.size for x in jax.tree.leaves(state.frozen))
     limit = device_limit_bytes()
-    print(f"trained params {trained / 1e6:.1f} M (f32), frozen {frozen / 1e6:.1f} M (bf16), device limit {limit}")
+    print(f"trained {trained / 1e6:.1f} M params (f32), frozen {frozen / 1e6:.1f} M (bf16)")
+    print(f"device memory limit: {limit} bytes")
 
     rows = []
     for p in offset_counts:
         for b in batches:
             batch = random_batch(config, b, p, seed=b * 10 + p)
-            compiled = step.lower(state, batch).compile()
-            memory = compiled.memory_analysis()
-            need = memory.argument_size_in_bytes + memory.temp_size_in_bytes + memory.output_size_in_bytes - memory.alias_size_in_bytes
-            if limit is not None and need > limit:
-                print(f"P={p} B={b}: needs {need / GIB:.1f} GiB > {limit / GIB:.1f} GiB, stopping P={p}")
+            try:
+                compiled = step.lower(state, batch).compile()
+                memory = compiled.memory_analysis()
+                need = (
+                    memory.argument_size_in_bytes
+                    + memory.temp_size_in_bytes
+                    + memory.output_size_in_bytes
+                    - memory.alias_size_in_bytes
+                )
+                if limit is not None and need > limit:
+                    print(f"P={p} B={b}: needs {need / GIB:.1f} GiB > {limit / GIB:.1f} GiB; stop")
+                    break
+                times = []
+                for i in range(2 + args.steps):
+                    start = time.perf_counter()
+                    state, metrics = compiled(state, batch)
+                    jax.block_until_ready(metrics["loss"])
+                    if i >= 2:
+                        times.append(time.perf_counter() - start)
+            except jax.errors.JaxRuntimeError as error:
+                if not out_of_memory(error):
+                    raise
+                print(f"P={p} B={b}: out of device memory, stopping P={p}")
+                del batch
+                if any(leaf.is_deleted() for leaf in jax.tree.leaves(state)):
+                    state = random_state(config, optimizer, 0)
                 break
-            times = []
-            for i in range(2 + args.steps):
-                start = time.perf_counter()
-                state, metrics = compiled(state, batch)
-                jax.block_until_ready(metrics["loss"])
-                if i >= 2:
-                    times.append(time.perf_counter() - start)
             median = statistics.median(times)
-            rows.append((p, b, median * 1e3, b / median, b * p / median, need / GIB, peak_bytes() / GIB))
-            print(f"P={p} B={b}: {median * 1e3:.1f} ms/step, {b / median:.1f} samples/s, loss {float(metrics['loss']):.3f}")
+            peak = peak_bytes() / GIB
+            rows.append((p, b, median * 1e3, b / median, b * p / median, need / GIB, peak))
+            loss = float(metrics["loss"])
+            print(f"P={p} B={b}: {median * 1e3:.1f} ms/step, {b / median:.1f} samples/s, loss {loss:.3f}")
 
     card = jax.devices()[0].device_kind
     commit = os.environ.get("RAVEL_COMMIT", "unknown")
     date = datetime.date.today().isoformat()
     by_key = {(r[0], r[1]): r[2] for r in rows}
     header = (
-        f"\n### Streaming-aligned training throughput, pi0.5 size, VLM frozen\n\n"
+        f"\n### Streaming-aligned training throughput, {model_label}, VLM frozen\n\n"
         f"{card}, {date}, commit {commit}; jax {jax.__version__}; 3 cameras, 200 text tokens, "
-        f"K=10, h=1; trained {trained / 1e6:.0f} M f32, frozen {frozen / 1e6:.0f} M bf16; median of "
+        f"K=10, h=1; trained {trained / 1e6:.1f} M f32, frozen {frozen / 1e6:.1f} M bf16; median of "
         f"{args.steps} steps. step memory: XLA memory analysis (args + temps + outputs - aliased); "
         "peak: device peak bytes in use so far in this process. P4/P1: step time of P = 4 over "
         "P = 1 at the same batch.\n\n"

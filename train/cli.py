@@ -1,7 +1,10 @@
 """`ravel-train`: streaming-aligned fine-tuning from a preset (train/presets/).
 
     ravel-train --preset tiny_cpu --out runs/tiny
-    ravel-train --preset pi05_libero_like --init ckpts/pi05_libero --tokenizer paligemma_tokenizer.model --out runs/libero
+    ravel-train --preset tiny_cpu --data demos/intercept_pick --cameras scene=base_0_rgb \
+        --out runs/tiny_mjx
+    ravel-train --preset pi05_libero_like --data demos/dom --init ckpts/pi05_libero \
+        --tokenizer paligemma_tokenizer.model --out runs/libero
 
 Writes <out>/metrics.jsonl, <out>/loss.png, <out>/checkpoints/ (resumed from when present) and
 <out>/export/ (an openpi-layout inference checkpoint). Multi-host: launch one process per host
@@ -18,7 +21,7 @@ import jax
 
 from ravel_jax.training import sharding
 from ravel_jax.training.checkpoint import initial_params
-from ravel_jax.training.data import StreamingSampler, dataset_norm_stats
+from ravel_jax.training.data import StreamingSampler, dataset_norm_stats, lerobot_episodes
 from ravel_jax.training.loop import METRICS_FILE, run
 from ravel_jax.transforms import PolicyTransforms
 from train import presets
@@ -54,6 +57,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--preset", required=True, choices=presets.names())
     parser.add_argument("--out", required=True, type=pathlib.Path, help="run directory")
     parser.add_argument("--init", help="openpi checkpoint to start from (default: the preset's)")
+    parser.add_argument(
+        "--data", type=pathlib.Path, help="a LeRobot v3.0 dataset (default: the preset's episodes)"
+    )
+    parser.add_argument(
+        "--cameras",
+        help="dataset camera to model camera, e.g. scene=base_0_rgb,wrist=left_wrist_0_rgb "
+        "(default: the preset's)",
+    )
     parser.add_argument("--tokenizer", help="SentencePiece model (default: the preset's)")
     parser.add_argument("--steps", type=int, help="override the preset's number of steps")
     parser.add_argument("--batch-size", type=int, help="override the preset's global batch size")
@@ -78,7 +89,13 @@ def main(argv=None) -> None:
         if value is not None
     }
     config = preset.config.replace(**overrides)
-    episodes = preset.episodes()
+    if args.data is None:
+        episodes = preset.episodes()
+    else:
+        cameras = preset.data_cameras
+        if args.cameras:
+            cameras = dict(pair.split("=", 1) for pair in args.cameras.split(","))
+        episodes = lerobot_episodes(args.data, cameras, progress=not args.no_progress)
     norm_stats = dataset_norm_stats(episodes)
     transforms = PolicyTransforms.from_config(
         config.model,
@@ -109,7 +126,9 @@ def main(argv=None) -> None:
     )
     if jax.process_index() == 0:
         plot_loss(args.out / METRICS_FILE, args.out / "loss.png")
-        print(f"metrics: {args.out / METRICS_FILE}\nloss plot: {args.out / 'loss.png'}\nexport: {args.out / 'export'}")
+        print(f"metrics: {args.out / METRICS_FILE}")
+        print(f"loss plot: {args.out / 'loss.png'}")
+        print(f"export: {args.out / 'export'}")
 
 
 if __name__ == "__main__":

@@ -57,7 +57,14 @@ def _from_tree(tree: Mapping) -> TrainState:
 class TrainCheckpointer:
     """Periodic asynchronous train-state saves with keep-last-N and exact resume."""
 
-    def __init__(self, directory: str | os.PathLike, *, save_every: int, keep: int = 2, async_save: bool = True):
+    def __init__(
+        self,
+        directory: str | os.PathLike,
+        *,
+        save_every: int,
+        keep: int = 2,
+        async_save: bool = True,
+    ):
         if save_every < 1 or keep < 1:
             raise ValueError(f"save_every and keep must be >= 1, got {save_every}, {keep}")
         self.directory = os.path.abspath(directory)
@@ -67,9 +74,13 @@ class TrainCheckpointer:
             enable_async_checkpointing=async_save,
             create=True,
         )
-        self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
+        self._manager = ocp.CheckpointManager(
+            self.directory, options=options, item_names=("state", "meta")
+        )
 
-    def save(self, step: int, state: TrainState, meta: Mapping[str, Any], *, force: bool = False) -> bool:
+    def save(
+        self, step: int, state: TrainState, meta: Mapping[str, Any], *, force: bool = False
+    ) -> bool:
         """Starts saving `state` as `step` if the interval says so (or `force`); returns whether
         a save was started. Returns before the write completes."""
         args = ocp.args.Composite(
@@ -92,7 +103,9 @@ class TrainCheckpointer:
         )
         restored = self._manager.restore(
             step,
-            args=ocp.args.Composite(state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()
+            ),
         )
         return _from_tree(restored["state"]), dict(restored["meta"])
 
@@ -105,7 +118,9 @@ class TrainCheckpointer:
         self._manager.close()
 
 
-def initial_params(config: Pi0Config, base_checkpoint: str | os.PathLike | None = None, seed: int = 0) -> dict:
+def initial_params(
+    config: Pi0Config, base_checkpoint: str | os.PathLike | None = None, seed: int = 0
+) -> dict:
     """The starting parameters (float32, openpi layout): the model's fresh init from `seed`, or
     every leaf of `base_checkpoint` (an openpi checkpoint directory holding `params/`).
 

@@ -1,9 +1,10 @@
 """Training batches from demonstration episodes: sampling (t_o, p), targets with padding masks,
 openpi preprocessing, and a background prefetcher.
 
-Episodes come in memory as `Episode`s (frames, states, actions and prompt of one demonstration),
-the interface a LeRobot v3 reader hands over episode by episode. Row t of an episode holds the
-observation at control step t and the action commanded after it (LeRobot's layout).
+Episodes come in memory as `Episode`s (frames, states, actions and prompt of one demonstration);
+`lerobot_episodes` reads them from a LeRobot v3.0 dataset (`ravel_jax.datasets`). Row t of an
+episode holds the observation at control step t and the action commanded after it (LeRobot's
+layout).
 
 A batch is a pure function of (seed, batch index, process index): resuming at step s draws
 exactly the batches an uninterrupted run draws from step s on, so the data position to save is
@@ -27,7 +28,9 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
+from ravel_jax.datasets.reader import LeRobotV3Dataset
 from ravel_jax.errors import DatasetError
 from ravel_jax.image_tools import normalize_image
 from ravel_jax.models.fop import FopObservation
@@ -70,6 +73,31 @@ class Episode:
         return len(self.state)
 
 
+def lerobot_episodes(root, cameras: Mapping[str, str], *, progress: bool = True) -> list[Episode]:
+    """Every episode of the LeRobot v3.0 dataset at `root`, decoded into memory.
+
+    cameras: dataset camera name (without "observation.images.") -> the model's camera key,
+    e.g. {"scene": "base_0_rgb", "wrist": "left_wrist_0_rgb"}; other dataset cameras are
+    dropped. The prompt is the episode's task.
+    """
+    dataset = LeRobotV3Dataset(root)
+    unknown = sorted(set(cameras) - set(dataset.cameras))
+    if unknown:
+        raise DatasetError(f"{root}: no camera {unknown}; the dataset has {list(dataset.cameras)}")
+    episodes = []
+    for i in tqdm(range(dataset.num_episodes), desc="reading episodes", disable=not progress):
+        raw = dataset.episode(i)
+        episodes.append(
+            Episode(
+                images={model_key: raw["images"][name] for name, model_key in cameras.items()},
+                state=raw["state"],
+                actions=raw["action"],
+                prompt=raw["task"],
+            )
+        )
+    return episodes
+
+
 def dataset_norm_stats(episodes: Sequence[Episode]) -> dict[str, NormStats]:
     """openpi's norm stats of "state" and "actions" over every row of every episode."""
     return {
@@ -100,7 +128,9 @@ class StreamingSampler:
         if not episodes:
             raise DatasetError("no episodes to train on")
         if num_offsets < 1 or max_offset < 0:
-            raise ValueError(f"num_offsets must be >= 1 and max_offset >= 0, got {num_offsets}, {max_offset}")
+            raise ValueError(
+                f"num_offsets must be >= 1 and max_offset >= 0, got {num_offsets}, {max_offset}"
+            )
         self.episodes = list(episodes)
         self.transforms = transforms
         self.horizon = horizon
@@ -110,7 +140,10 @@ class StreamingSampler:
         self.process_index = process_index
         self.fop_image_keys = tuple(fop_image_keys)
         missing = [
-            (e.prompt, key) for e in self.episodes for key in self.fop_image_keys if key not in e.images
+            (e.prompt, key)
+            for e in self.episodes
+            for key in self.fop_image_keys
+            if key not in e.images
         ]
         if missing:
             raise DatasetError(f"FOP cameras missing from episodes (prompt, camera): {missing[:5]}")
@@ -138,20 +171,28 @@ class StreamingSampler:
                 images[key] = np.zeros_like(reference)
                 image_mask[key] = False
         model_dict = self.transforms.example(
-            {"image": images, "image_mask": image_mask, "state": episode.state[t_o], "prompt": episode.prompt}
+            {
+                "image": images,
+                "image_mask": image_mask,
+                "state": episode.state[t_o],
+                "prompt": episode.prompt,
+            }
         )
         model_dict["actions"] = self.transforms.actions_in(targets)
         model_dict["action_mask"] = mask
         model_dict["offsets"] = offsets.astype(np.int32)
         if self.fop_image_keys:
             t_a = t_o + offsets
-            model_dict["fop_images"] = {key: episode.images[key][t_a] for key in self.fop_image_keys}
+            model_dict["fop_images"] = {
+                key: episode.images[key][t_a] for key in self.fop_image_keys
+            }
             state = normalize(
                 episode.state[t_a],
                 self.transforms.norm_stats["state"],
                 use_quantiles=self.transforms.use_quantiles,
             )
-            model_dict["fop_state"] = pad_to_dim(state, self.transforms.action_dim).astype(np.float32)
+            state = pad_to_dim(state, self.transforms.action_dim)
+            model_dict["fop_state"] = state.astype(np.float32)
         return model_dict
 
     def batch(self, index: int, batch_size: int) -> StreamingBatch:
@@ -175,9 +216,12 @@ def collate(examples: Sequence[Mapping[str, Any]], image_keys: Sequence[str]) ->
     def stack(name):
         return np.stack([e[name] for e in examples])
 
-    images = {key: normalize_image(np.stack([e["image"][key] for e in examples])) for key in image_keys}
+    images = {
+        key: normalize_image(np.stack([e["image"][key] for e in examples])) for key in image_keys
+    }
     masks = {
-        key: np.asarray([bool(e["image_mask"].get(key, True)) for e in examples]) for key in image_keys
+        key: np.asarray([bool(e["image_mask"].get(key, True)) for e in examples])
+        for key in image_keys
     }
     obs = Observation(
         images=images,

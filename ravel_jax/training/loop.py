@@ -62,7 +62,9 @@ def run(
 
     abstract = jax.eval_shape(init, params)
     shardings = sharding.state_shardings(abstract, mesh)
-    checkpointer = TrainCheckpointer(out_dir / "checkpoints", save_every=config.save_every, keep=config.keep)
+    checkpointer = TrainCheckpointer(
+        out_dir / "checkpoints", save_every=config.save_every, keep=config.keep
+    )
     if checkpointer.latest_step() is not None:
         state, meta = checkpointer.restore(abstract, shardings)
         start = int(meta["data_position"])
@@ -83,7 +85,12 @@ def run(
     writer = jax.process_index() == 0
     metrics_path = out_dir / METRICS_FILE
     prefetcher = Prefetcher(lambda index: sampler.batch(index, local_batch), start, config.prefetch)
-    bar = tqdm(total=config.num_steps, initial=start, desc=config.name, disable=not (progress and writer))
+    bar = tqdm(
+        total=config.num_steps,
+        initial=start,
+        desc=config.name,
+        disable=not (progress and writer),
+    )
     try:
         last_time, last_step = time.perf_counter(), start
         for index, host_batch in prefetcher:

@@ -1,9 +1,9 @@
 """pi0.5 at full size as the paper fine-tunes it on LIBERO (table tab:sync-training-config):
 K = 10 slots of h = 1, batch 128, 5K steps, VLM frozen; openpi's pi05_libero optimizer and EMA.
 
-Start it from openpi's checkpoint with `--init <pi05_libero checkpoint>` and PaliGemma's
-tokenizer with `--tokenizer`. Its episodes are the generated reaching demos until the LeRobot v3
-reader lands (`ravel_jax.datasets`).
+Start it from openpi's checkpoint with `--init <pi05_libero checkpoint>`, PaliGemma's tokenizer
+with `--tokenizer`, and train on a LeRobot v3.0 dataset with `--data` (cameras "scene" and
+"wrist", as `ravel-demos` writes them). Without `--data` it runs on generated reaching demos.
 """
 
 from ravel_jax.config import Pi0Config
