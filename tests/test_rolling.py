@@ -208,3 +208,32 @@ def test_horizon_mismatch_is_refused(models):
     base, _ = models
     with pytest.raises(ValueError, match="must equal the model's action_horizon = 10"):
         RollingPolicy(base, RollingConfig(num_slots=4, actions_per_slot=2))
+
+
+def test_rolling_step_reads_the_current_observation_through_fop():
+    """With FOP on, rolling_step takes the current observation; with the gates opened, a
+    different current image changes the released action (and nothing retraces)."""
+    from ravel_jax.config import FopConfig
+    from ravel_jax.errors import ObservationError
+    from ravel_jax.models.fop import FopObservation
+
+    fop = FopConfig(widths=(8, 16), depths=(1, 1), image_size=32, layers=(1,), num_heads=4)
+    config = fixture_config(dtype="float32", offset_conditioning=True, fop=fop)
+    policy = RollingPolicy(config.create(nnx.Rngs(7)), RollingConfig(num_slots=5, actions_per_slot=2))
+    params = nnx.to_pure_dict(policy.params)
+    params["fop"]["adapters"]["gate"] = jnp.full_like(params["fop"]["adapters"]["gate"], 0.5)
+    nnx.replace_by_pure_dict(policy.params, params)
+    context = policy.encode_context(policy.params, random_observation(config, 1))
+    delta, robot_state = temporal_offset(jnp.array([2]), 5), jnp.zeros((1, config.action_dim))
+
+    def step(image_value):
+        images = {k: jnp.full((1, 32, 32, 3), image_value) for k in config.image_keys}
+        fop_obs = FopObservation(images, robot_state)
+        state = policy.init_state(jax.random.key(0), 1)
+        return policy.rolling_step(policy.params, state, context, delta, robot_state, fop_obs)[0]
+
+    a, b = step(-0.5), step(0.5)
+    assert float(jnp.max(jnp.abs(a - b))) > 1e-4
+    assert policy.rolling_step._cache_size() == 1
+    with pytest.raises(ObservationError):
+        policy.rolling_step(policy.params, policy.init_state(jax.random.key(0), 1), context, delta, robot_state)
