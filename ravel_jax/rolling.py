@@ -111,7 +111,11 @@ def init_rolling_state(
     return RollingState(
         x=jax.random.normal(noise_rng, shape, jnp.float32),
         time=jnp.ones((batch, config.num_slots), jnp.float32),
-        ref_state=jnp.zeros((batch, action_dim), jnp.float32) if state is None else state,
+        ref_state=(
+            jnp.zeros((batch, action_dim), jnp.float32)
+            if state is None
+            else jax.lax.convert_element_type(state, jnp.float32)
+        ),
         updates=jnp.zeros((batch, config.num_slots), jnp.int32),
         rng=rng,
     )
