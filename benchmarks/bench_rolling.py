@@ -57,6 +57,17 @@ def random_params(model_config: Pi0Config, seed: int):
     return graphdef, jax.tree.unflatten(treedef, make())
 
 
+def benchmark_model_config(horizon: int, text_tokens: int, small: bool) -> Pi0Config:
+    """pi0.5 at openpi's real sizes with the offset encoder (or the fixture size, for CPU)."""
+    if small:
+        from ravel_jax.config import fixture_config
+
+        return fixture_config(offset_conditioning=True, action_horizon=horizon)
+    return Pi0Config(
+        pi05=True, action_horizon=horizon, max_token_len=text_tokens, offset_conditioning=True
+    )
+
+
 def random_observation(config: Pi0Config, seed: int) -> Observation:
     rng = np.random.default_rng(seed)
     size = config.vision.image_size
@@ -117,19 +128,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
 
     rolling_config = RollingConfig(args.slots, args.actions_per_slot)
-    if args.small:
-        from ravel_jax.config import fixture_config
-
-        model_config = fixture_config(
-            offset_conditioning=True, action_horizon=rolling_config.horizon
-        )
-    else:
-        model_config = Pi0Config(
-            pi05=True,
-            action_horizon=rolling_config.horizon,
-            max_token_len=args.text_tokens,
-            offset_conditioning=True,
-        )
+    model_config = benchmark_model_config(rolling_config.horizon, args.text_tokens, args.small)
     graphdef, params = random_params(model_config, seed=0)
     model = nnx.merge(graphdef, params)
     policy = RollingPolicy(model, rolling_config, args.layout)

@@ -26,10 +26,9 @@ import datetime
 import os
 
 import jax
-from bench_rolling import card_name, random_observation, random_params
+from bench_rolling import benchmark_model_config, card_name, random_observation, random_params
 from flax import nnx
 
-from ravel_jax.config import Pi0Config, fixture_config
 from ravel_jax.rolling import RollingConfig
 from ravel_jax.runtime import ActionLoop, MonotonicClock, RuntimeConfig, RuntimeKernels, run_fixed_rate
 
@@ -75,15 +74,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
 
     rolling_config = RollingConfig(10, 1)
-    if args.small:
-        model_config = fixture_config(offset_conditioning=True, action_horizon=rolling_config.horizon)
-    else:
-        model_config = Pi0Config(
-            pi05=True,
-            action_horizon=rolling_config.horizon,
-            max_token_len=args.text_tokens,
-            offset_conditioning=True,
-        )
+    model_config = benchmark_model_config(rolling_config.horizon, args.text_tokens, args.small)
     graphdef, params = random_params(model_config, seed=0)
     model = nnx.merge(graphdef, params)
     frames = [random_observation(model_config, seed) for seed in range(args.frames)]
