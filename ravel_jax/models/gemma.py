@@ -55,9 +55,12 @@ class RMSNorm(nnx.Module):
     def __init__(self, width: int, stack: tuple[int, ...] = ()):
         self.scale = nnx.Param(zeros((*stack, width)))
 
-    def __call__(self, x: Array, cond: Array | None = None) -> tuple[Array, None]:
+    def modulation(self, cond: Array | None, dtype) -> None:
         if cond is not None:
             raise ValueError("RMSNorm takes no conditioning; this expert was built without adaRMS")
+        return None
+
+    def __call__(self, x: Array, modulation: None = None) -> tuple[Array, None]:
         return (rms_normalize(x) * (1 + self.scale[...])).astype(x.dtype), None
 
 
@@ -67,15 +70,35 @@ class AdaRMSNorm(nnx.Module):
     `cond` is [B, C] (one vector per sequence, openpi's form) or [B, T, C] (one per token, the
     rolling buffer's form). The modulation Dense runs in x's dtype; y is formed in float32 and
     cast to x's dtype; the gate [B, 1 or T, D] multiplies the residual branch.
+
+    The modulation depends on the conditioning only, so `Gemma` computes it for every layer of
+    a stack in one batched GEMM before the layers run (`modulation`), and each layer's norm
+    takes its slice (`__call__`).
     """
 
     def __init__(self, width: int, cond_width: int, *, rngs: nnx.Rngs, stack: tuple[int, ...] = ()):
         self.Dense_0 = Dense(cond_width, 3 * width, rngs=rngs, stack=stack, zero_init=True)
 
-    def __call__(self, x: Array, cond: Array | None) -> tuple[Array, Array]:
+    def modulation(self, cond: Array | None, dtype) -> Array:
+        """Dense_0(cond) in `dtype`: [*stack, *cond.shape[:-1], 3D] (all layers of a stack at once)."""
         if cond is None:
             raise ValueError("adaRMS needs a conditioning vector (the flow-time embedding)")
-        modulation = self.Dense_0(cond, dtype=x.dtype)
+        kernel = self.Dense_0.kernel[...].astype(dtype)
+        bias = self.Dense_0.bias[...].astype(dtype)
+        cond = cond.astype(dtype)
+        if kernel.ndim == 2:
+            return jnp.dot(cond, kernel) + bias
+        # Stacked [L, C, 3D]: a GEMM batched over layers reads the stack in place.
+        depth, width = kernel.shape[0], cond.shape[-1]
+        rows = jnp.broadcast_to(cond.reshape(1, -1, width), (depth, cond.size // width, width))
+        out = jax.lax.dot_general(rows, kernel, (((2,), (1,)), ((0,), (0,))))
+        out = out + bias[:, None, :]
+        return out.reshape(depth, *cond.shape[:-1], kernel.shape[-1])
+
+    def __call__(self, x: Array, modulation: Array | None) -> tuple[Array, Array]:
+        """x [B, T, D], modulation [B, 3D] or [B, T, 3D] (one layer's) -> (y, gate)."""
+        if modulation is None:
+            raise ValueError("adaRMS needs a conditioning vector (the flow-time embedding)")
         if modulation.ndim == 2:
             modulation = modulation[:, None, :]
         scale, shift, gate = jnp.split(modulation, 3, axis=-1)
@@ -245,15 +268,32 @@ class Layers(nnx.Module):
     def _part(self, name: str, i: int):
         return getattr(self, name if i == 0 else f"{name}_{i}")
 
-    def __call__(self, xs, positions, mask, conds, cache: KVCache | None):
-        """One layer (called on a slice by `scan_layers`). Returns (new xs, this layer's k, v)."""
+    def modulations(self, conds, dtype) -> list[tuple[Array, Array] | None]:
+        """Per expert, the adaRMS modulations of every layer, (pre-attention, pre-ffw), each
+        [L, B, (T,) 3D]; None where the expert has no conditioning. `conds`: per expert or None."""
+        out = []
+        for i, cond in enumerate(conds):
+            if cond is None:
+                out.append(None)
+                continue
+            norms = self._part("pre_attention_norm", i), self._part("pre_ffw_norm", i)
+            out.append(tuple(norm.modulation(cond, dtype) for norm in norms))
+        return out
+
+    def __call__(self, xs, positions, mask, modulations, cache: KVCache | None):
+        """One layer (called on a slice by `scan_layers`). Returns (new xs, this layer's k, v).
+
+        modulations: per expert, this layer's (pre-attention, pre-ffw) adaRMS modulation
+        (`Layers.modulations` sliced at the layer) or None.
+        """
         normed, gates = [], []
         for i, x in enumerate(xs):
             if x is None:
                 normed.append(None)
                 gates.append(None)
                 continue
-            y, gate = self._part("pre_attention_norm", i)(x, conds[i])
+            mod = modulations[i]
+            y, gate = self._part("pre_attention_norm", i)(x, None if mod is None else mod[0])
             normed.append(y)
             gates.append(gate)
         attn_outs, kv = self.attn(normed, positions, mask, cache)
@@ -263,7 +303,8 @@ class Layers(nnx.Module):
                 out.append(None)
                 continue
             x = gated_residual(x, attn_outs[i], gates[i])
-            y, gate = self._part("pre_ffw_norm", i)(x, conds[i])
+            mod = modulations[i]
+            y, gate = self._part("pre_ffw_norm", i)(x, None if mod is None else mod[1])
             out.append(gated_residual(x, self._part("mlp", i)(y), gate))
         return out, kv
 
@@ -337,24 +378,31 @@ class Gemma(nnx.Module):
         """
         conds = list(conds) if conds is not None else [None] * len(xs)
         xs = [None if x is None else x.astype(self.dtype) for x in xs]
+        # Every layer's adaRMS modulation up front, one batched GEMM per norm; [L, ...] slices
+        # travel with the cache as per-layer scan inputs.
+        modulations = self.layers.modulations(
+            [None if x is None else c for x, c in zip(xs, conds)], self.dtype
+        )
 
-        def body(layer, carry, layer_cache):
-            return layer(carry, positions, mask, conds, layer_cache)
+        def body(layer, carry, per_layer):
+            layer_cache, layer_modulations = per_layer
+            return layer(carry, positions, mask, layer_modulations, layer_cache)
 
+        per_layer = (cache, modulations)
         if adapters:
-            xs, kv = self._scan_with_adapters(body, xs, cache, adapters, remat)
+            xs, kv = self._scan_with_adapters(body, xs, per_layer, adapters, remat)
         else:
-            xs, kv = scan_layers(self.layers, body, xs, cache, remat=remat, unroll=self.unroll)
+            xs, kv = scan_layers(self.layers, body, xs, per_layer, remat=remat, unroll=self.unroll)
         outs = []
         for i, x in enumerate(xs):
             if x is None:
                 outs.append(None)
                 continue
             norm = getattr(self, "final_norm" if i == 0 else f"final_norm_{i}")
-            outs.append(norm(x, conds[i])[0])
+            outs.append(norm(x, norm.modulation(conds[i], self.dtype))[0])
         return outs, kv
 
-    def _scan_with_adapters(self, body, xs, cache, adapters, remat):
+    def _scan_with_adapters(self, body, xs, per_layer, adapters, remat):
         """The layer scan cut after every adapter layer, the adapter applied to expert 1 there."""
         layers = [layer for layer, _ in adapters]
         if layers != sorted(set(layers)) or layers[0] < 0 or layers[-1] >= self.depth:
@@ -365,7 +413,7 @@ class Gemma(nnx.Module):
         kvs, start = [], 0
         for stop in sorted({*(layer + 1 for layer in layers), self.depth}):
             xs, kv = scan_layer_range(
-                self.layers, body, xs, cache, start, stop, remat=remat, unroll=self.unroll
+                self.layers, body, xs, per_layer, start, stop, remat=remat, unroll=self.unroll
             )
             kvs.append(kv)
             if stop - 1 in after:
