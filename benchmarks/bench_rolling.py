@@ -132,7 +132,7 @@ def main(argv=None) -> None:
     graphdef, params = random_params(model_config, seed=0)
     model = nnx.merge(graphdef, params)
     policy = RollingPolicy(model, rolling_config, args.layout)
-    graphdef, params = policy.graphdef, policy.params
+    params, merge = policy.params, policy.merge
     obs = random_observation(model_config, 1)
     noise = jax.random.normal(
         jax.random.key(1), (1, model_config.action_horizon, model_config.action_dim)
@@ -141,25 +141,25 @@ def main(argv=None) -> None:
 
     @jax.jit
     def denoise_10(params, context, state, noise):
-        return nnx.merge(graphdef, params).denoise(context, state, noise, num_steps=args.slots)
+        return merge(params).denoise(context, state, noise, num_steps=args.slots)
 
     @jax.jit
     def siglip_x3(params, obs):
-        img = nnx.merge(graphdef, params).PaliGemma.img
+        img = merge(params).PaliGemma.img
         return [img(obs.images[k]) for k in model_config.image_keys]
 
     @jax.jit
     def llm_prefill(params, prefix_tokens, input_mask):
         from ravel_jax.models.pi0 import make_attn_mask
 
-        llm = nnx.merge(graphdef, params).PaliGemma.llm
+        llm = merge(params).PaliGemma.llm
         mask = make_attn_mask(input_mask, jnp.zeros(input_mask.shape[1:], jnp.bool_))
         positions = jnp.cumsum(input_mask.astype(jnp.int32), axis=1) - 1
         return llm([prefix_tokens, None], positions, mask)[1]
 
     @jax.jit
     def embed_prefix(params, obs):
-        return nnx.merge(graphdef, params).embed_prefix(obs)
+        return merge(params).embed_prefix(obs)
 
     context = jax.block_until_ready(policy.encode_context(params, obs))
     prefix_tokens, prefix_mask, _ = jax.block_until_ready(embed_prefix(params, obs))

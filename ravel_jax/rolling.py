@@ -179,8 +179,10 @@ def rolling_update(
 class RollingPolicy:
     """The jitted entry points of rolling inference for one model and one RollingConfig.
 
-    All functions take the parameters explicitly (`policy.params`, an nnx.State pytree) so they
-    stay pure and vmappable; `rolling_step` donates its RollingState.
+    All functions take the parameters explicitly (`policy.params`: openpi's nested dict of
+    arrays, in the policy's layout) so they stay pure and vmappable; `rolling_step` donates its
+    RollingState. A plain dict crosses the jit boundary in C++; an nnx.State is flattened in
+    Python on every call, which cost about 0.15 ms per call on a 2-core CPU host.
 
       encode_context(params, obs) -> PrefixContext
       rolling_step(params, state, context, delta, robot_state, fop_obs=None)
@@ -210,20 +212,25 @@ class RollingPolicy:
             )
         self.config = config
         self.model_config = model_config
-        self.graphdef, self.params = nnx.split(model)
-        graphdef = self.graphdef
+        self.graphdef, state = nnx.split(model)
+        self.params = nnx.to_pure_dict(state)
+        # merge() rebuilds the State from the dict's leaves, so both must list them in one order.
+        self._state_treedef = jax.tree.structure(state)
+        self._params_treedef = jax.tree.structure(self.params)
+        if any(a is not b for a, b in zip(jax.tree.leaves(self.params), jax.tree.leaves(state), strict=True)):
+            raise ValueError("RollingPolicy: the model's state does not flatten like its pure dict")
         uses_offset = model_config.offset_conditioning
+        merge = self.merge
 
         def encode_context(params, obs) -> PrefixContext:
-            return nnx.merge(graphdef, params).prefill(obs)
+            return merge(params).prefill(obs)
 
         def rolling_step(params, state, context, delta, robot_state, fop_obs=None):
-            model = nnx.merge(graphdef, params)
-            return rolling_update(model, config, state, context, robot_state, delta, fop_obs)
+            return rolling_update(merge(params), config, state, context, robot_state, delta, fop_obs)
 
         def synchronous_chunk(params, state, obs, delta0=0.0):
             """The paper's synchronous protocol: one prefill, then K updates with p = 0..K-1."""
-            model = nnx.merge(graphdef, params)
+            model = merge(params)
             context = model.prefill(obs)
             batch = obs.state.shape[0]
 
@@ -241,13 +248,22 @@ class RollingPolicy:
 
         def full_denoise_chunk(params, obs, noise):
             """The baseline with the same budget: one prefill, K full-chunk Euler steps."""
-            model = nnx.merge(graphdef, params)
-            return model.sample_actions(None, obs, num_steps=config.num_slots, noise=noise)
+            return merge(params).sample_actions(None, obs, num_steps=config.num_slots, noise=noise)
 
         self.encode_context = jax.jit(encode_context)
         self.rolling_step = jax.jit(rolling_step, donate_argnums=1)
         self.synchronous_chunk = jax.jit(synchronous_chunk, donate_argnums=1)
         self.full_denoise_chunk = jax.jit(full_denoise_chunk)
+
+    def merge(self, params: dict) -> Pi0:
+        """The model (in the policy's layout) over `params`, a tree like `policy.params`."""
+        leaves, treedef = jax.tree.flatten(params)
+        if treedef != self._params_treedef:
+            raise ValueError(
+                "params does not have the structure of this policy's params (policy.params, "
+                f"{self._params_treedef.num_leaves} arrays); got {treedef.num_leaves} arrays"
+            )
+        return nnx.merge(self.graphdef, jax.tree.unflatten(self._state_treedef, leaves))
 
     def init_state(self, rng: Array, batch: int, state: Array | None = None) -> RollingState:
         return init_rolling_state(rng, batch, self.config, self.model_config.action_dim, state)

@@ -204,6 +204,15 @@ def test_full_denoise_baseline_is_k_euler_steps(models):
     )
 
 
+def test_params_of_another_structure_are_refused(models):
+    base, _ = models
+    policy = RollingPolicy(base, RollingConfig(num_slots=10))
+    params = dict(policy.params)
+    del params["action_out_proj"]
+    with pytest.raises(ValueError, match=r"structure of this policy's params .* got \d+ arrays"):
+        policy.full_denoise_chunk(params, random_observation(base.config, 0), None)
+
+
 def test_horizon_mismatch_is_refused(models):
     base, _ = models
     with pytest.raises(ValueError, match="must equal the model's action_horizon = 10"):
@@ -220,9 +229,8 @@ def test_rolling_step_reads_the_current_observation_through_fop():
     fop = FopConfig(widths=(8, 16), depths=(1, 1), image_size=32, layers=(1,), num_heads=4)
     config = fixture_config(dtype="float32", offset_conditioning=True, fop=fop)
     policy = RollingPolicy(config.create(nnx.Rngs(7)), RollingConfig(num_slots=5, actions_per_slot=2))
-    params = nnx.to_pure_dict(policy.params)
-    params["fop"]["adapters"]["gate"] = jnp.full_like(params["fop"]["adapters"]["gate"], 0.5)
-    nnx.replace_by_pure_dict(policy.params, params)
+    gate = policy.params["fop"]["adapters"]["gate"]
+    policy.params["fop"]["adapters"]["gate"] = jnp.full_like(gate, 0.5)
     context = policy.encode_context(policy.params, random_observation(config, 1))
     delta, robot_state = temporal_offset(jnp.array([2]), 5), jnp.zeros((1, config.action_dim))
 

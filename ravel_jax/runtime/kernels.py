@@ -20,7 +20,6 @@ next is built. Shapes are fixed, so each function traces once per piece.
 from __future__ import annotations
 
 import jax
-from flax import nnx
 
 from ravel_jax.models.pi0 import Pi0
 from ravel_jax.rolling import RollingConfig, RollingPolicy, rolling_update
@@ -38,7 +37,7 @@ class RuntimeKernels:
         self.pieces = plan_pieces(model.config, pieces)
         self.encode = self.policy.encode_context
         self.step = self.policy.rolling_step
-        graphdef = self.policy.graphdef
+        merge = self.policy.merge
         last = len(self.pieces) - 1
 
         def advance(model, i, carry, obs):
@@ -47,7 +46,7 @@ class RuntimeKernels:
 
         def make_tick(i):
             def tick(params, carry, obs, state, context, delta, robot_state, fop_obs=None):
-                model = nnx.merge(graphdef, params)
+                model = merge(params)
                 out = advance(model, i, carry, obs)
                 actions, state = rolling_update(
                     model, rolling_config, state, context, robot_state, delta, fop_obs
@@ -60,7 +59,7 @@ class RuntimeKernels:
 
         def make_only(i):
             def only(params, carry, obs):
-                return advance(nnx.merge(graphdef, params), i, carry, obs)
+                return advance(merge(params), i, carry, obs)
 
             return jax.jit(only, donate_argnums=1 if i < last else ())
 
