@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import os
 import statistics
 import subprocess
@@ -123,6 +124,7 @@ def main(argv=None) -> None:
     parser.add_argument("--label", default="", help="names this run's variant (flags)")
     parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
     parser.add_argument("--results", help="Markdown file to append the table to")
+    parser.add_argument("--json", help="file to write {row: {median, p95, max}} (ms) to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--rows", help="comma-separated subset of rows to measure (default: all)")
     args = parser.parse_args(argv)
@@ -251,6 +253,13 @@ def main(argv=None) -> None:
     if args.results:
         with open(args.results, "a") as f:
             f.write(table)
+    if args.json:
+        summary = {
+            name: {"median": statistics.median(ms), "p95": float(np.percentile(ms, 95)), "max": max(ms)}
+            for name, (ms, _) in rows.items()
+        }
+        with open(args.json, "w") as f:
+            json.dump(summary, f)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,81 @@
+"""Rolling-inference latency under several layouts and XLA flag sets, side by side in one run.
+
+Each variant runs benchmarks/bench_rolling.py in its own process (XLA reads XLA_FLAGS once per
+process), appends its table to --results, and the summary printed last gives each row's median
+and P95 with the ratio to the first variant, the baseline measured in the same run.
+
+A variant is `label=layout` or `label=layout:FLAGS`, FLAGS being XLA_FLAGS verbatim, e.g.
+  base=stacked  serving=serving  while_graph=stacked:--xla_gpu_enable_command_buffer=FUSION,WHILE
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def parse_variant(text: str) -> tuple[str, str, str]:
+    """'label=layout[:flags]' -> (label, layout, flags)."""
+    label, sep, rest = text.partition("=")
+    layout, _, flags = rest.partition(":")
+    if not sep or not label or layout not in ("stacked", "serving"):
+        raise SystemExit(f"--variant {text!r}: expected label=stacked|serving[:XLA_FLAGS]")
+    return label, layout, flags
+
+
+def run_variant(label, layout, flags, rows, extra, results, timeout) -> dict | str:
+    """The variant's {row: {median, p95, max}}, or the reason it produced none."""
+    with tempfile.NamedTemporaryFile(suffix=".json") as out:
+        cmd = [sys.executable, str(HERE / "bench_rolling.py"), "--layout", layout,
+               "--label", f"{label}{': ' + flags if flags else ''}", "--json", out.name, *extra]
+        if rows:
+            cmd += ["--rows", rows]
+        if results:
+            cmd += ["--results", results]
+        env = dict(os.environ, XLA_FLAGS=" ".join(filter(None, [os.environ.get("XLA_FLAGS", ""), flags])))
+        try:
+            proc = subprocess.run(cmd, env=env, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return f"timed out after {timeout} s"
+        if proc.returncode != 0:
+            return f"exit status {proc.returncode}"
+        return json.loads(Path(out.name).read_text())
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--variant", action="append", required=True, help="label=layout[:XLA_FLAGS]")
+    parser.add_argument("--rows", default="rolling_step", help="bench_rolling --rows")
+    parser.add_argument("--results", help="Markdown file each variant appends its table to")
+    parser.add_argument("--timeout", type=int, default=300, help="seconds per variant")
+    args, extra = parser.parse_known_args(argv)
+
+    variants = [parse_variant(v) for v in args.variant]
+    measured = {}
+    for label, layout, flags in variants:
+        measured[label] = run_variant(label, layout, flags, args.rows, extra, args.results, args.timeout)
+        print(f"[{label}] {measured[label] if isinstance(measured[label], str) else 'done'}", flush=True)
+
+    base_label = variants[0][0]
+    base = measured[base_label] if isinstance(measured[base_label], dict) else {}
+    print(f"\n| variant | layout | row | median ms | P95 ms | ratio to {base_label} |")
+    print("| --- | --- | --- | ---: | ---: | ---: |")
+    for label, layout, flags in variants:
+        result = measured[label]
+        if isinstance(result, str):
+            print(f"| {label} | {layout} | - | {result} | | |")
+            continue
+        for row, stats in result.items():
+            ratio = f"{stats['median'] / base[row]['median']:.3f}" if row in base else ""
+            print(f"| {label} | {layout} | {row} | {stats['median']:.3f} | {stats['p95']:.3f} | {ratio} |")
+
+
+if __name__ == "__main__":
+    main()
