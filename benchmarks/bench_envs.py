@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import os
 import subprocess
 import time
 
@@ -84,8 +85,9 @@ def main():
         rows.append(measure(args.task, n, args.ticks, args.size, args.repeats, n == max(args.n)))
         tqdm.write(str(rows[-1]))
     device = jax.devices()[0]
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
+    commit = os.environ.get("RAVEL_COMMIT") or subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
     lines = [
         f"\n### Env throughput, {args.task}, 2 cameras {args.size}x{args.size} "
         f"({device.platform}: {device.device_kind}; {datetime.date.today()}; commit {commit})\n",

@@ -195,11 +195,11 @@ class RollingPolicy:
     """
 
     def __init__(self, model: Pi0, config: RollingConfig, layout: str = "stacked"):
-        """`layout`: "stacked" runs the model's own arrays as a layer scan (openpi's numerics;
-        the fastest rolling step measured so far, benchmarks/RESULTS.md); "serving" fuses the
-        projection weights and unrolls the layers (`ravel_jax.models.serving`; it holds a second
-        copy of the attention and MLP weights while the caller keeps `model`, and has not yet
-        been timed on a GPU in this form)."""
+        """`layout`: "stacked" runs the model's own arrays as a layer scan (openpi's numerics,
+        bit for bit); "serving" fuses the projection weights and unrolls the layers
+        (`ravel_jax.models.serving`), the faster form on a GPU (H200: rolling step 1.38 against
+        2.09 ms, encode_context 16.8 against 18.2 ms, benchmarks/RESULTS.md); it holds a second
+        copy of the attention and MLP weights while the caller keeps `model`."""
         if layout not in ("serving", "stacked"):
             raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
         if layout == "serving":

@@ -27,10 +27,13 @@ from ravel_jax.runtime.interleaved import finish, plan_pieces, run_piece, start_
 
 
 class RuntimeKernels:
-    """Compiled entry points for `model` with `rolling_config`, the prefill in `pieces` pieces."""
+    """Compiled entry points for `model` with `rolling_config`, the prefill in `pieces` pieces,
+    the weights in `layout` ("stacked" or "serving", as `RollingPolicy` takes it)."""
 
-    def __init__(self, model: Pi0, rolling_config: RollingConfig, pieces: int = 1):
-        self.policy = RollingPolicy(model, rolling_config)
+    def __init__(
+        self, model: Pi0, rolling_config: RollingConfig, pieces: int = 1, layout: str = "stacked"
+    ):
+        self.policy = RollingPolicy(model, rolling_config, layout)
         self.params = self.policy.params
         self.model_config = model.config
         self.rolling_config = rolling_config
