@@ -69,6 +69,29 @@ def test_example_targets_start_at_t_a_and_mask_the_episode_end(sampler):
     np.testing.assert_array_equal(example["offsets"], [0, 2, 6])
 
 
+def test_relative_targets_are_absolute_ones_minus_the_state_at_t_a(sampler):
+    relative = StreamingSampler(
+        sampler.episodes, sampler.transforms, horizon=H, num_offsets=P, max_offset=6, seed=1,
+        relative_dims=(True, False),
+    )
+    episode, offsets = sampler.episodes[1], np.asarray([0, 3, 6])
+    absolute = sampler.example(episode, 4, offsets)["actions"]
+    got = relative.example(episode, 4, offsets)["actions"]
+    # The state at t_a = 4 + p, normalised and padded: rolling.py's model coordinates.
+    state = relative.state_at(episode, 4 + offsets)
+    assert np.ptp(state[:, 0]) > 0.1  # the state moves between the offsets' t_a
+    np.testing.assert_array_equal(got[..., 0], absolute[..., 0] - state[:, None, 0])
+    np.testing.assert_array_equal(got[..., 1:], absolute[..., 1:])
+    batch, reference = relative.batch(2, 8), sampler.batch(2, 8)
+    assert not np.array_equal(batch.actions[..., 0], reference.actions[..., 0])
+    np.testing.assert_array_equal(batch.actions[..., 1:], reference.actions[..., 1:])
+    with pytest.raises(ValueError, match="relative_dims has 33 entries"):
+        StreamingSampler(
+            sampler.episodes, sampler.transforms, horizon=H, num_offsets=P, max_offset=6,
+            relative_dims=(True,) * 33,
+        )
+
+
 def test_batches_never_wrap_and_are_a_function_of_the_index(sampler):
     batch = sampler.batch(7, 64)
     raw = _raw(sampler, batch.actions)

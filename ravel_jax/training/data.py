@@ -13,8 +13,11 @@ the step itself.
 Per example: t_o uniform over all frames of all episodes; P offsets p uniform in
 [0, min(max_offset, T - 1 - t_o)] (t_a = t_o + p stays inside the episode); targets are rows
 t_a .. t_a + H - 1, normalised and padded to the model's action dim (`PolicyTransforms.actions_in`);
-rows past the episode's end repeat its last action, as LeRobot does, and are masked False. For a
-model with FOP (`fop_image_keys` given) each offset also carries the observation at t_a (the
+rows past the episode's end repeat its last action, as LeRobot does, and are masked False. With
+`relative_dims` (paper appendix A) the targets' relative dims are taken against the state at t_a,
+in normalised coordinates: target - state, both normalised and padded to the action dim, which is
+what `ravel_jax.rolling` feeds the model at that control step (`RollingConfig.relative_dims`).
+For a model with FOP (`fop_image_keys` given) each offset also carries the observation at t_a (the
 FOP cameras' frames and the normalised state), as the Fast Observation Pathway sees it at
 deployment.
 """
@@ -111,6 +114,8 @@ class StreamingSampler:
 
     horizon: H = K * h target rows per offset. num_offsets: P. max_offset: the largest p.
     fop_image_keys: the FOP cameras (`Pi0Config.fop_image_keys`); empty for a model without FOP.
+    relative_dims: per action dim, True where targets are relative to the state at t_a (padded
+    with False up to the action dim); None for absolute targets.
     """
 
     def __init__(
@@ -124,6 +129,7 @@ class StreamingSampler:
         seed: int = 0,
         process_index: int = 0,
         fop_image_keys: Sequence[str] = (),
+        relative_dims: Sequence[bool] | None = None,
     ):
         if not episodes:
             raise DatasetError("no episodes to train on")
@@ -148,6 +154,15 @@ class StreamingSampler:
         if missing:
             raise DatasetError(f"FOP cameras missing from episodes (prompt, camera): {missing[:5]}")
         self._ends = np.cumsum([e.length for e in self.episodes])
+        self.relative = None
+        if relative_dims is not None:
+            dims = list(relative_dims)
+            if len(dims) > transforms.action_dim:
+                raise ValueError(
+                    f"relative_dims has {len(dims)} entries but action_dim is "
+                    f"{transforms.action_dim}"
+                )
+            self.relative = np.asarray(dims + [False] * (transforms.action_dim - len(dims)))
 
     @property
     def num_frames(self) -> int:
@@ -155,8 +170,9 @@ class StreamingSampler:
 
     def example(self, episode: Episode, t_o: int, offsets: np.ndarray) -> dict[str, Any]:
         """One example: openpi's model dict of the observation at t_o, plus "actions"
-        [P, H, A], "action_mask" [P, H], "offsets" [P] and, with FOP, "fop_images" {camera:
-        [P, h, w, 3] uint8} and "fop_state" [P, A] at each t_a."""
+        [P, H, A] (relative dims against the state at t_a), "action_mask" [P, H], "offsets" [P]
+        and, with FOP, "fop_images" {camera: [P, h, w, 3] uint8} and "fop_state" [P, A] at each
+        t_a."""
         rows = t_o + offsets[:, None] + np.arange(self.horizon)[None, :]
         mask = rows < episode.length
         targets = episode.actions[np.minimum(rows, episode.length - 1)]
@@ -178,22 +194,29 @@ class StreamingSampler:
                 "prompt": episode.prompt,
             }
         )
-        model_dict["actions"] = self.transforms.actions_in(targets)
+        t_a = t_o + offsets
+        actions = self.transforms.actions_in(targets)
+        if self.relative is not None:
+            current = self.state_at(episode, t_a)[:, None, :]
+            actions = np.where(self.relative, actions - current, actions)
+        model_dict["actions"] = actions
         model_dict["action_mask"] = mask
         model_dict["offsets"] = offsets.astype(np.int32)
         if self.fop_image_keys:
-            t_a = t_o + offsets
             model_dict["fop_images"] = {
                 key: episode.images[key][t_a] for key in self.fop_image_keys
             }
-            state = normalize(
-                episode.state[t_a],
-                self.transforms.norm_stats["state"],
-                use_quantiles=self.transforms.use_quantiles,
-            )
-            state = pad_to_dim(state, self.transforms.action_dim)
-            model_dict["fop_state"] = state.astype(np.float32)
+            model_dict["fop_state"] = self.state_at(episode, t_a)
         return model_dict
+
+    def state_at(self, episode: Episode, steps: np.ndarray) -> np.ndarray:
+        """[len(steps), A] float32: the episode's state at `steps`, normalised and padded."""
+        state = normalize(
+            episode.state[steps],
+            self.transforms.norm_stats["state"],
+            use_quantiles=self.transforms.use_quantiles,
+        )
+        return pad_to_dim(state, self.transforms.action_dim).astype(np.float32)
 
     def batch(self, index: int, batch_size: int) -> StreamingBatch:
         """Batch number `index` of this process, `batch_size` rows, numpy leaves."""
