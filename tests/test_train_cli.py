@@ -3,6 +3,7 @@ falls; it writes metrics JSONL, a loss plot and an openpi-layout export."""
 
 import json
 
+from ravel_jax.training.lora import LoraConfig
 from train import cli, presets
 
 
@@ -12,6 +13,19 @@ def test_presets_are_valid():
     assert libero.model.expert.width == 1024 and libero.model.vlm.width == 2048
     assert libero.objective.num_slots * libero.objective.actions_per_slot == 10
     assert libero.batch_size == 128 and libero.num_steps == 5000
+    assert libero.augment and libero.lora is None and not presets.load("tiny_cpu").config.augment
+
+
+def test_lora_and_augment_flags_override_the_preset():
+    preset = presets.load("pi05_libero_like")
+
+    def config(*flags):
+        return cli.train_config(cli.parse_args(["--preset", "pi05_libero_like", "--out", "x", *flags]), preset)
+
+    assert config() == preset.config
+    lora = config("--lora-rank", "16", "--no-augment")
+    assert lora.lora == LoraConfig(16, 16, 16.0, 16.0) and not lora.augment
+    assert config("--lora-rank", "0").lora is None
 
 
 def test_tiny_preset_loss_falls(tmp_path):

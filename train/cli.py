@@ -5,6 +5,7 @@
         --out runs/tiny_mjx
     ravel-train --preset pi05_libero_like --data demos/dom --init ckpts/pi05_libero \
         --tokenizer paligemma_tokenizer.model --out runs/libero
+    ravel-train --preset pi05_libero_like --lora-rank 32 ...   (LoRA on the action expert)
 
 Writes <out>/metrics.jsonl, <out>/loss.png, <out>/checkpoints/ (resumed from when present) and
 <out>/export/ (an openpi-layout inference checkpoint). Multi-host: launch one process per host
@@ -21,7 +22,9 @@ import jax
 
 from ravel_jax.training import sharding
 from ravel_jax.training.checkpoint import initial_params
+from ravel_jax.training.config import TrainConfig
 from ravel_jax.training.data import StreamingSampler, dataset_norm_stats, lerobot_episodes
+from ravel_jax.training.lora import LoraConfig
 from ravel_jax.training.loop import METRICS_FILE, run
 from ravel_jax.transforms import PolicyTransforms
 from train import presets
@@ -70,14 +73,23 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--batch-size", type=int, help="override the preset's global batch size")
     parser.add_argument("--fsdp", type=int, help="devices on the mesh's fsdp axis")
     parser.add_argument("--seed", type=int, help="override the preset's seed")
+    parser.add_argument(
+        "--lora-rank",
+        type=int,
+        help="train rank-R LoRA adapters (alpha = R) on the action expert's attention and MLP "
+        "in place of its weights; 0 trains the full expert (default: the preset's)",
+    )
+    parser.add_argument(
+        "--augment",
+        action=argparse.BooleanOptionalAction,
+        help="openpi's training image augmentations (default: the preset's)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser.parse_args(argv)
 
 
-def main(argv=None) -> None:
-    args = parse_args(argv)
-    sharding.initialize_distributed()
-    preset = presets.load(args.preset)
+def train_config(args: argparse.Namespace, preset: presets.Preset) -> TrainConfig:
+    """The preset's TrainConfig with the command line's overrides."""
     overrides = {
         key: value
         for key, value in {
@@ -85,10 +97,20 @@ def main(argv=None) -> None:
             "batch_size": args.batch_size,
             "fsdp_devices": args.fsdp,
             "seed": args.seed,
+            "augment": args.augment,
         }.items()
         if value is not None
     }
-    config = preset.config.replace(**overrides)
+    if args.lora_rank is not None:
+        overrides["lora"] = LoraConfig.of_rank(args.lora_rank) if args.lora_rank > 0 else None
+    return preset.config.replace(**overrides)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    sharding.initialize_distributed()
+    preset = presets.load(args.preset)
+    config = train_config(args, preset)
     if args.data is None:
         episodes = preset.episodes()
     else:
@@ -112,6 +134,7 @@ def main(argv=None) -> None:
         seed=config.seed,
         process_index=jax.process_index(),
         fop_image_keys=config.model.fop_image_keys,
+        relative_dims=config.relative_dims,
     )
     params = initial_params(config.model, args.init or preset.base_checkpoint, seed=config.seed)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -35,6 +35,7 @@ from ravel_jax.config import Pi0Config
 from ravel_jax.errors import CheckpointError, CheckpointMismatchError
 from ravel_jax.models.pi0 import model_params, param_shapes
 from ravel_jax.normalize import NormStats
+from ravel_jax.training.lora import LoraConfig, fold_lora
 from ravel_jax.training.state import TrainState
 
 # Leaves RAVEL adds to an openpi model; a base checkpoint may lack them (they start fresh).
@@ -166,13 +167,15 @@ def export_inference(
     *,
     use_ema: bool = True,
     overwrite: bool = False,
+    lora: LoraConfig | None = None,
 ):
     """Writes `state`'s model (EMA weights where kept and `use_ema`) as an openpi checkpoint.
 
-    Every process must call it (the sharded weights are gathered); process 0 writes and gets the
-    path, the others None.
+    A state trained with LoRA needs its `lora` config: the factors are folded into the weights,
+    so the checkpoint holds plain weights (`fold_lora`). Every process must call it (the sharded
+    weights are gathered); process 0 writes and gets the path, the others None.
     """
-    params = state.params(use_ema=use_ema)
+    params = fold_lora(state.params(use_ema=use_ema), lora)
     if jax.process_count() > 1:
         params = multihost_utils.process_allgather(params, tiled=True)
     params = jax.device_get(params)

@@ -41,7 +41,8 @@ def run(
     `params`: the initial openpi-layout tree (`ravel_jax.training.init.initial_params`).
     `out_dir` gets `checkpoints/` (resumed from when it holds one), `metrics.jsonl` (one line
     per `log_every` steps: step, loss, grad_norm, param_norm, lr, valid_fraction,
-    samples_per_s) and at the end `export/` (an openpi checkpoint with `asset_id`).
+    samples_per_s) and at the end `export/` (an openpi checkpoint with `asset_id`; LoRA adapters
+    folded into plain weights).
     `on_step(step, metrics)` runs after each step (step counts completed steps).
     """
     out_dir = pathlib.Path(out_dir)
@@ -58,6 +59,7 @@ def run(
             ema=config.ema_decay is not None,
             seed=config.seed,
             frozen_dtype=frozen_dtype,
+            lora=config.lora,
         )
 
     abstract = jax.eval_shape(init, params)
@@ -72,11 +74,12 @@ def run(
         state = jax.jit(init, out_shardings=shardings)(params)
         start = 0
     train_step = make_train_step(
-        ModelBinder(config.model),
+        ModelBinder(config.model, config.lora),
         config.objective,
         optimizer,
         lr_schedule(config.optimizer),
         config.ema_decay,
+        augment=config.augment,
     )
     example = sampler.batch(0, local_batch)
     step = jit_train_step(
@@ -118,5 +121,7 @@ def run(
         bar.close()
         prefetcher.close()
         checkpointer.close()
-    export_inference(out_dir / "export", state, norm_stats, asset_id, overwrite=True)
+    export_inference(
+        out_dir / "export", state, norm_stats, asset_id, overwrite=True, lora=config.lora
+    )
     return state

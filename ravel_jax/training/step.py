@@ -3,17 +3,21 @@
 Gradients are taken with respect to `state.trained` only; the frozen tree enters as a constant,
 so the VLM prefill (which reads frozen leaves only) keeps no activations for a backward pass.
 Step s draws its noise and profile from fold_in(state.rng, s), so a resumed run repeats an
-uninterrupted one exactly.
+uninterrupted one exactly. With `augment`, that key splits into (loss key, augmentation key) and
+the observation's images get openpi's training augmentations (`ravel_jax.training.augment`)
+before the loss, on device, one key per example.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import optax
 
+from ravel_jax.training.augment import augment_observation
 from ravel_jax.training.objective import ObjectiveConfig, StreamingBatch, streaming_loss
 from ravel_jax.training.state import ModelBinder, TrainState, merge_params
 
@@ -27,15 +31,19 @@ def make_train_step(
     optimizer: optax.GradientTransformation,
     schedule: optax.Schedule,
     ema_decay: float | None = None,
+    augment: bool = False,
 ) -> StepFn:
     """`train_step(state, batch) -> (next state, metrics)`, metrics float32 scalars: loss,
-    grad_norm (before clipping), param_norm (trained leaves), lr (of this step),
-    valid_fraction (unmasked target tokens)."""
+    grad_norm (before clipping), param_norm (trained leaves, LoRA factors included), lr (of this
+    step), valid_fraction (unmasked target tokens). `augment`: openpi's image augmentations."""
     if ema_decay is not None and not 0.0 < ema_decay < 1.0:
         raise ValueError(f"ema_decay must lie in (0, 1), got {ema_decay}")
 
     def train_step(state: TrainState, batch: StreamingBatch):
         rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
+        if augment:
+            rng, augment_rng = jax.random.split(rng)
+            batch = dataclasses.replace(batch, obs=augment_observation(augment_rng, batch.obs))
 
         def loss_fn(trained):
             model = binder.bind(merge_params(trained, state.frozen))

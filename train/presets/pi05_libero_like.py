@@ -1,5 +1,6 @@
 """pi0.5 at full size as the paper fine-tunes it on LIBERO (table tab:sync-training-config):
-K = 10 slots of h = 1, batch 128, 5K steps, VLM frozen; openpi's pi05_libero optimizer and EMA.
+K = 10 slots of h = 1, batch 128, 5K steps, VLM frozen; openpi's pi05_libero optimizer and EMA,
+and openpi's training image augmentations.
 
 Start it from openpi's checkpoint with `--init <pi05_libero checkpoint>`, PaliGemma's tokenizer
 with `--tokenizer`, and train on a LeRobot v3.0 dataset with `--data` (cameras "scene" and
@@ -29,6 +30,7 @@ def preset() -> Preset:
         save_every=1000,
         keep=2,
         log_every=20,
+        augment=True,
     )
     return Preset(
         config=config,
