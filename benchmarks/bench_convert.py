@@ -4,20 +4,23 @@
 
 1. A random pi0.5 tree at openpi's production shapes (gemma_2b + gemma_300m + So400m/14, vocab
    257152; 3,353,433,872 parameters; shapes from the fixture's params_openpi_reference_sizes.txt)
-   is written with `openpi.write_params` in a child process.
+   is written with `openpi.write_params` in a child process, one lazily drawn leaf at a time.
 2. `ravel-convert to-pytorch` and then `to-openpi` run, each in its own child process that
    reports its wall time and its peak RSS (`ru_maxrss`), so that neither the generator nor
    the other direction counts.
-3. A line per direction is appended to benchmarks/RESULTS.md with machine, date and commit.
+3. A line per direction is appended to benchmarks/RESULTS.md with machine, date and commit,
+   and the peak RSS as a fraction of the weights.
 
-The weights take 6.7 GB in bfloat16, 13.4 GB in float32; to-pytorch streams leaf by leaf, and
-to-openpi holds the converted tree (one copy) while orbax writes it.
+The weights take 6.7 GB in bfloat16, 13.4 GB in float32. Both directions stream leaf by leaf:
+to-pytorch reads one orbax leaf and writes its torch tensors; to-openpi assembles one JAX leaf
+from its torch tensors when `openpi.write_params` stores it, so neither holds the whole tree.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import json
 import math
 import os
@@ -50,24 +53,27 @@ def production_shapes() -> dict[str, tuple[int, ...]]:
 
 
 def generate(out: pathlib.Path, dtype: str) -> None:
-    """Writes the random full-size checkpoint (params/ only) to `out`."""
-    from tqdm import tqdm
-
+    """Writes the random full-size checkpoint (params/ only) to `out`, one leaf in memory."""
     from ravel_jax.checkpoints import openpi
 
-    rng = np.random.default_rng(0)
     dt = np.dtype(np.float32 if dtype == "float32" else ml_dtypes.bfloat16)
-    flat = {}
-    for path, shape in tqdm(production_shapes().items(), desc="random tree"):
+
+    def draw(index: int, shape: tuple[int, ...]) -> np.ndarray:
         # small normal values, drawn in float32 chunks to bound the temporary memory
+        rng = np.random.default_rng([0, index])
         leaf = np.empty(shape, dt)
         rows = leaf.reshape(-1)
         for start in range(0, rows.size, 1 << 26):
             stop = min(rows.size, start + (1 << 26))
             rows[start:stop] = rng.standard_normal(stop - start, np.float32) * 0.02
-        flat[path] = leaf
+        return leaf
+
+    flat = {
+        path: openpi.LazyLeaf(shape, dt, functools.partial(draw, index, shape))
+        for index, (path, shape) in enumerate(production_shapes().items())
+    }
     out.mkdir(parents=True)
-    openpi.write_params(out / "params", openpi.unflatten(flat))
+    openpi.write_params(out / "params", openpi.unflatten(flat), progress=True)
 
 
 def child(argv: list[str]) -> None:
@@ -125,13 +131,13 @@ def main() -> None:
         lines = [
             f"\n### ravel-convert, full pi0.5 ({weights:,} params, {args.dtype}), {date}, commit {commit}\n",
             f"Machine: {_machine()}. Weights {weight_bytes / 2**30:.2f} GiB. Each direction ran in its own process.\n",
-            "| direction | wall time | peak RSS | output size |",
-            "| --- | --- | --- | --- |",
+            "| direction | wall time | peak RSS | peak / weights | output size |",
+            "| --- | --- | --- | --- | --- |",
         ]
         for name, result, output in (("to-pytorch", to_pt, torch_dir), ("to-openpi", to_jax, back)):
             lines.append(
                 f"| {name} | {result['seconds']:.0f} s | {result['peak_rss_bytes'] / 2**30:.2f} GiB | "
-                f"{_size(output) / 2**30:.2f} GiB |"
+                f"{result['peak_rss_bytes'] / weight_bytes:.2f}x | {_size(output) / 2**30:.2f} GiB |"
             )
         print("\n".join(lines))
         with open(RESULTS, "a") as results:

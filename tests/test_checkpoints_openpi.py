@@ -1,10 +1,12 @@
 """openpi checkpoint I/O against the openpi-written fixture checkpoints (both stored forms)."""
 
 import hashlib
+import json
 import os
 import pathlib
 import re
 import shutil
+import weakref
 
 import jax
 import jax.numpy as jnp
@@ -489,26 +491,80 @@ def test_existing_destination_is_kept_unless_overwrite(tmp_path, params, params_
     assert [p.name for p in tmp_path.iterdir()] == ["params"]
 
 
-def test_failed_write_leaves_nothing_behind(tmp_path, params, monkeypatch):
+def failing_midway(flat: dict, fail_at: str) -> dict:
+    """`flat` as LazyLeafs whose load of `fail_at` raises OSError('disk full')."""
+
+    def leaf(path, array):
+        def load():
+            if path == fail_at:
+                raise OSError("disk full")
+            return np.asarray(array)
+
+        return openpi.LazyLeaf(array.shape, np.dtype(array.dtype), load)
+
+    return openpi.unflatten({path: leaf(path, array) for path, array in flat.items()})
+
+
+def test_failed_write_leaves_nothing_behind(tmp_path, params):
     dest = openpi.write_params(tmp_path / "params", params)
     before = tree_digest(dest)
-
-    def fail_midway(params_dir, flat):
-        real_save(params_dir, flat)
-        raise OSError("disk full")
-
-    real_save = openpi._save_params
-    monkeypatch.setattr(openpi, "_save_params", fail_midway)
+    flat = openpi.flatten(params)
+    broken = failing_midway(flat, fail_at=sorted(flat)[len(flat) // 2])
     with pytest.raises(OSError, match="disk full"):
-        openpi.write_params(dest, params, overwrite=True)
+        openpi.write_params(dest, broken, overwrite=True)
     with pytest.raises(OSError, match="disk full"):
-        openpi.write_checkpoint(tmp_path / "ckpt", params, {})
+        openpi.write_checkpoint(tmp_path / "ckpt", broken, {})
     assert tree_digest(dest) == before
     assert [p.name for p in tmp_path.iterdir()] == ["params"]
 
 
+def test_lazy_leaves_are_stored_one_at_a_time_in_path_order(tmp_path, params, capsys):
+    flat = {path: np.asarray(leaf) for path, leaf in openpi.flatten(params).items()}
+    order, loaded, alive_at_load = [], [], []
+
+    def leaf(path, array):
+        def load():
+            order.append(path)
+            alive_at_load.append(sum(ref() is not None for ref in loaded))
+            copy = array.copy()
+            loaded.append(weakref.ref(copy))
+            return copy
+
+        return openpi.LazyLeaf(array.shape, array.dtype, load)
+
+    lazy = openpi.unflatten({path: leaf(path, array) for path, array in flat.items()})
+    dest = openpi.write_params(tmp_path / "lazy", lazy, progress=True)
+    assert "writing params: 100%" in capsys.readouterr().err
+    assert order == sorted(flat) and len(order) == 51
+    assert alive_at_load == [0] * 51
+    assert all(ref() is None for ref in loaded)
+    read = openpi.read_params(dest, restore_type=np.ndarray, progress=False)
+    assert_bitwise_equal(read, openpi.unflatten(flat))
+
+    # Stored exactly as orbax stores the numpy tree, which openpi's restore_params reads.
+    ocp.PyTreeCheckpointer().save(tmp_path / "orbax", {"params": openpi.unflatten(flat)})
+    ours = json.loads((dest / "_METADATA").read_text())
+    assert ours == json.loads((tmp_path / "orbax" / "_METADATA").read_text())
+    assert {leaf["value_metadata"]["value_type"] for leaf in ours["tree_metadata"].values()} == {
+        "np.ndarray"
+    }
+
+
+def test_lazy_leaf_that_breaks_its_declaration_is_refused(tmp_path, params):
+    flat = {path: np.asarray(leaf) for path, leaf in openpi.flatten(params).items()}
+    wrong = flat[Q_EINSUM][:, :, :, :8]
+    flat[Q_EINSUM] = openpi.LazyLeaf(flat[Q_EINSUM].shape, flat[Q_EINSUM].dtype, lambda: wrong)
+    message = (
+        f"^{Q_EINSUM}: LazyLeaf declared \\(4, 8, 64, 16\\) float32, "
+        "load returned \\(4, 8, 64, 8\\) float32$"
+    )
+    with pytest.raises(CheckpointMismatchError, match=message):
+        openpi.write_params(tmp_path / "params", openpi.unflatten(flat))
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_bad_inputs_to_the_writers_write_nothing(tmp_path, params):
-    message = "^action_in_proj/bias: expected a jax.Array or numpy array, got list$"
+    message = "^action_in_proj/bias: expected a jax.Array, numpy array or LazyLeaf, got list$"
     with pytest.raises(TypeError, match=message):
         openpi.write_params(tmp_path / "params", {**params, "action_in_proj": {"bias": [0.0]}})
     with pytest.raises(ValueError, match="asset id '../up': must be a relative path"):

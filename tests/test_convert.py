@@ -4,6 +4,7 @@ import json
 import math
 import pathlib
 import re
+import weakref
 
 import ml_dtypes
 import numpy as np
@@ -136,6 +137,23 @@ def test_round_trip_of_fixture_is_bitwise(dtype, lerobot, fixture_ckpt, fixture_
     _assert_trees_bitwise_equal(_read_flat(back), source)
     stats = "assets/fixture_droid_like/norm_stats.json"
     assert (back / stats).read_bytes() == (pt / stats).read_bytes() == (fixture_ckpt / stats).read_bytes()
+
+
+def test_import_assembles_one_leaf_at_a_time(exported, fixture_params, tmp_path, monkeypatch):
+    """Each JAX leaf is built only after the previous one is stored and released."""
+    assemble = pytorch.TensorMap.to_jax
+    built, alive_at_build = [], []
+
+    def to_jax(self, read):
+        alive_at_build.append(sum(ref() is not None for ref in built))
+        leaf = assemble(self, read)
+        built.append(weakref.ref(leaf))
+        return leaf
+
+    monkeypatch.setattr(pytorch.TensorMap, "to_jax", to_jax)
+    back = pytorch.import_checkpoint(exported, tmp_path / "back", progress=False)
+    assert alive_at_build == [0] * len(fixture_params) == [0] * 51
+    _assert_trees_bitwise_equal(_read_flat(back), fixture_params)
 
 
 def test_export_dtype_casts_every_tensor(fixture_ckpt, fixture_params, tmp_path):

@@ -26,16 +26,23 @@ Leaves are restored one at a time, straight into the requested dtype and shardin
 restore arguments (tensorstore casts while reading), so beyond the arrays already returned a
 read holds only the leaf in transit (its decoded chunks and, for `jax.Array`, one host buffer),
 never a second copy of the weights. A read error names the parameter and the directory.
+
+Writing streams the same way: `write_params` stores numpy leaves and `LazyLeaf`s (a leaf built
+only when it is stored, as the PyTorch importer builds each leaf from its torch tensors) one at
+a time, through orbax's own numpy handler, so a tree of lazy leaves is written holding one leaf
+and never the weights. The output goes to a temporary sibling and is renamed when complete.
 """
 
 from __future__ import annotations
 
+import asyncio
+import dataclasses
 import math
 import os
 import pathlib
 import shutil
 import uuid
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import jax
@@ -60,6 +67,10 @@ NON_WEIGHT_FIELDS = ("action_horizon", "max_token_len", "dtype", "image_keys")
 # Largest zarr chunk `write_params` writes. Reading decodes one chunk at a time into the output,
 # so chunking bounds what a read holds beyond the arrays it returns; openpi reads any chunking.
 WRITE_CHUNK_BYTES = 64 * 2**20
+# Target size of the OCDBT data files `write_params` writes (orbax's default is 2 GiB on local
+# disks). Tensorstore buffers a data file's worth of encoded chunks before writing it, so this
+# bounds what a write holds beyond the leaf being stored; readers are indifferent to it.
+WRITE_DATA_FILE_BYTES = WRITE_CHUNK_BYTES
 
 # Paths whose presence tells the model kind (openpi-spec section 3).
 _PI05_MARKERS = ("time_mlp_in/kernel", "PaliGemma/llm/final_norm_1/Dense_0/kernel")
@@ -464,16 +475,94 @@ def check_params(tree, expected, allow_extra: bool = False) -> None:
 # ----------------------------------------------------------------------------------------------
 
 
-def _checked_leaves(tree: Mapping) -> dict[str, jax.Array | np.ndarray]:
+@dataclasses.dataclass(frozen=True)
+class LazyLeaf:
+    """A leaf that `write_params` materializes only when it stores it.
+
+    `load()` returns the numpy array of `shape` and `dtype`; it is called once, in the tree's
+    flattening order (keys sorted at every level), after the previous lazy or numpy leaf is
+    stored and released.
+    Converters use it to build one leaf at a time (`ravel_jax.checkpoints.pytorch`).
+    """
+
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    load: Callable[[], np.ndarray]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the array `load` returns (what orbax's write scheduling asks of a leaf)."""
+        return math.prod(self.shape) * np.dtype(self.dtype).itemsize
+
+
+Leaf = jax.Array | np.ndarray | LazyLeaf
+
+
+class _HostLeafHandler(ocp.type_handlers.TypeHandler):
+    """orbax TypeHandler that stores host leaves (numpy arrays, `LazyLeaf`s) one after another.
+
+    Each leaf goes through orbax's own `NumpyHandler`, so the stored form (zarr v2 in OCDBT,
+    `value_type` "np.ndarray") is the one `ocp.PyTreeCheckpointer().save` gives a numpy tree, but
+    a leaf is materialized only once the previous one is stored, and never copied: orbax's
+    default numpy handler deep-copies every leaf of the tree before writing any. Beyond the
+    arrays the caller holds, a write holds one leaf and tensorstore's buffers for it.
+    `on_stored()` is called after each leaf.
+    """
+
+    def __init__(self, on_stored: Callable[[], None]):
+        self._numpy = ocp.type_handlers.NumpyHandler(deepcopy_host_arrays=False)
+        self._on_stored = on_stored
+
+    def typestr(self) -> str:
+        return self._numpy.typestr()
+
+    async def metadata(self, infos):
+        return await self._numpy.metadata(infos)
+
+    async def deserialize(self, infos, args=None):
+        return await self._numpy.deserialize(infos, args)
+
+    async def serialize(self, values, infos, args=None):
+        args = args or [ocp.SaveArgs()] * len(values)
+        stores = self._store_in_turn(list(values), list(infos), list(args))
+        return [ocp.future.CommitFutureAwaitingContractedSignals(stores, name="host_leaves")]
+
+    async def _store_in_turn(self, values: list, infos: list, args: list) -> None:
+        for value, info, arg in zip(values, infos, args):
+            array = _materialize(_leaf_path(info), value) if isinstance(value, LazyLeaf) else value
+            for commit in await self._numpy.serialize([array], [info], [arg]):
+                await asyncio.to_thread(commit.result)
+            del array  # released before the next leaf is loaded
+            self._on_stored()
+
+
+def _leaf_path(info: ocp.type_handlers.ParamInfo) -> str:
+    """The '/'-joined parameter path of a leaf of {"params": tree}, as `flatten` writes it."""
+    return "/".join(str(getattr(key, "key", key)) for key in info.keypath[1:])
+
+
+def _materialize(name: str, leaf: LazyLeaf) -> np.ndarray:
+    array = leaf.load()
+    if not isinstance(array, np.ndarray):
+        raise TypeError(f"{name}: LazyLeaf.load returned {type(array).__name__}, not a numpy array")
+    if tuple(array.shape) != tuple(leaf.shape) or array.dtype != np.dtype(leaf.dtype):
+        raise CheckpointMismatchError(
+            f"{name}: LazyLeaf declared {tuple(leaf.shape)} {np.dtype(leaf.dtype)}, "
+            f"load returned {tuple(array.shape)} {array.dtype}"
+        )
+    return array
+
+
+def _checked_leaves(tree: Mapping) -> dict[str, Leaf]:
     if not isinstance(tree, Mapping):
         raise TypeError(f"params must be a nested dict of arrays, got {type(tree).__name__}")
     flat = flatten(tree)
     if not flat:
         raise ValueError("params: the tree has no leaves")
     for path, leaf in flat.items():
-        if not isinstance(leaf, (jax.Array, np.ndarray)):
+        if not isinstance(leaf, (jax.Array, np.ndarray, LazyLeaf)):
             kind = type(leaf).__name__
-            raise TypeError(f"{path}: expected a jax.Array or numpy array, got {kind}")
+            raise TypeError(f"{path}: expected a jax.Array, numpy array or LazyLeaf, got {kind}")
     return flat
 
 
@@ -506,38 +595,70 @@ def _staged_write(dest, overwrite: bool, fill) -> pathlib.Path:
     return dest
 
 
-def _save_params(params_dir: pathlib.Path, flat: Mapping[str, Any]) -> None:
-    checkpointer = ocp.Checkpointer(ocp.PyTreeCheckpointHandler(use_ocdbt=True, use_zarr3=False))
-    tree = {PARAMS_KEY: unflatten(flat)}
-    chunking = {path: ocp.SaveArgs(chunk_byte_size=WRITE_CHUNK_BYTES) for path in flat}
-    save_args = {PARAMS_KEY: unflatten(chunking)}
-    checkpointer.save(epath.Path(params_dir), args=ocp.args.PyTreeSave(tree, save_args=save_args))
+def _save_params(params_dir: pathlib.Path, flat: Mapping[str, Leaf], progress: bool) -> None:
+    """Stores `flat` as an orbax PyTree checkpoint {"params": tree} in `params_dir` (created).
+
+    Host leaves (numpy, `LazyLeaf`) are stored one at a time by `_HostLeafHandler`, with a bar
+    over them when `progress`; `jax.Array` leaves go through orbax's own array handler, which
+    stores them as openpi's training writer does.
+    """
+    host = sum(not isinstance(leaf, jax.Array) for leaf in flat.values())
+    with tqdm(total=host, desc="writing params", unit="leaf", disable=not progress or not host) as bar:
+        streaming = _HostLeafHandler(on_stored=bar.update)
+        registry = ocp.type_handlers.create_type_handler_registry(
+            (jax.Array, ocp.type_handlers.get_type_handler(jax.Array)),
+            (np.ndarray, streaming),
+            (LazyLeaf, streaming),
+        )
+        handler = ocp.PyTreeCheckpointHandler(
+            use_ocdbt=True, use_zarr3=False, type_handler_registry=registry
+        )
+        tree = {PARAMS_KEY: unflatten(flat)}
+        chunking = {path: ocp.SaveArgs(chunk_byte_size=WRITE_CHUNK_BYTES) for path in flat}
+        save_args = {PARAMS_KEY: unflatten(chunking)}
+        save = ocp.args.PyTreeSave(
+            tree, save_args=save_args, ocdbt_target_data_file_size=WRITE_DATA_FILE_BYTES
+        )
+        ocp.Checkpointer(handler).save(epath.Path(params_dir), args=save)
 
 
-def write_params(params_dir, tree: Mapping, overwrite: bool = False) -> pathlib.Path:
+def write_params(
+    params_dir, tree: Mapping, overwrite: bool = False, progress: bool = False
+) -> pathlib.Path:
     """Writes a nested pure dict of arrays as an openpi `params/` directory; returns its path.
 
     The result is an orbax PyTree checkpoint (OCDBT, zarr v2) holding {"params": tree}, without a
     `value` level: the form `ocp.PyTreeCheckpointer().save` gives, which openpi's
-    `restore_params` reads. Leaves are written in their own dtype (cast before if needed), as
-    given (`jax.Array` or numpy, bfloat16 included), in zarr chunks of at most
-    `WRITE_CHUNK_BYTES` (openpi's writer uses one chunk per array; both read the same). The
-    checkpoint is built in a temporary sibling directory and renamed into place when complete;
-    an existing `params_dir` is an error unless `overwrite`.
+    `restore_params` reads. Leaves are `jax.Array`, numpy arrays or `LazyLeaf`s, written in
+    their own dtype (bfloat16 included; cast before if needed) in zarr chunks of at most
+    `WRITE_CHUNK_BYTES` (openpi's writer uses one chunk per array; both read the same).
+
+    Memory: numpy and lazy leaves are stored one at a time, in the tree's order, without a
+    copy, so a tree of `LazyLeaf`s is written holding one leaf (plus tensorstore's buffers for
+    it) and never the tree; `jax.Array` leaves are written by orbax's array handler, which
+    stages host copies of them. `progress` shows a bar over the numpy and lazy leaves.
+
+    The checkpoint is built in a temporary sibling directory and renamed into place when
+    complete; a failure (a `LazyLeaf.load` that raises included) leaves an existing
+    `params_dir` as it was. An existing `params_dir` is an error unless `overwrite`.
     """
     flat = _checked_leaves(tree)
-    return _staged_write(params_dir, overwrite, lambda staged: _save_params(staged, flat))
+    return _staged_write(params_dir, overwrite, lambda staged: _save_params(staged, flat, progress))
 
 
 def write_checkpoint(
-    ckpt_dir, params: Mapping, assets: Mapping[str, Any], overwrite: bool = False
+    ckpt_dir,
+    params: Mapping,
+    assets: Mapping[str, Any],
+    overwrite: bool = False,
+    progress: bool = False,
 ) -> pathlib.Path:
     """Writes `<ckpt_dir>/params` and `<ckpt_dir>/assets/<asset_id>/norm_stats.json`.
 
     `assets`: {asset_id: norm stats}, each value the path of an existing norm_stats.json (copied
     byte for byte) or a {key: NormStats} mapping such as `read_checkpoint` returns (written by
-    `ravel_jax.normalize.save_norm_stats`). The whole checkpoint appears at once, or not at all
-    (see `write_params`).
+    `ravel_jax.normalize.save_norm_stats`). `params` and `progress` as in `write_params`, whose
+    memory bounds hold here too. The whole checkpoint appears at once, or not at all.
     """
     flat = _checked_leaves(params)
     for asset_id in assets:
@@ -550,7 +671,7 @@ def write_checkpoint(
 
     def fill(staged: pathlib.Path) -> None:
         staged.mkdir()
-        _save_params(staged / PARAMS_KEY, flat)
+        _save_params(staged / PARAMS_KEY, flat, progress)
         for asset_id, stats in assets.items():
             target = staged / "assets" / asset_id / NORM_STATS_FILENAME
             target.parent.mkdir(parents=True)

@@ -57,7 +57,6 @@ import pathlib
 import shutil
 from collections.abc import Callable, Iterator, Mapping
 
-import jax
 import numpy as np
 from tqdm import tqdm
 
@@ -877,24 +876,34 @@ def import_checkpoint(
     """PyTorch checkpoint (directory with model.safetensors, or the file) -> openpi checkpoint.
 
     Accepts openpi's PyTorch layout and LeRobot's (`model.` prefix). Writes `<out_dir>/params`
-    (orbax, pure dict) and copies `assets/` found beside the safetensors file. `dtype` (None:
-    as stored) casts every leaf; `heads` as in `plan_torch_checkpoint`. Holds the converted tree
-    (one copy of the weights, as host jax.Arrays) plus one leaf in transit. Checks everything
-    before writing; atomic like `export_checkpoint`.
+    (orbax, pure dict, numpy leaves) and copies `assets/` found beside the safetensors file.
+    `dtype` (None: as stored) casts every leaf; `heads` as in `plan_torch_checkpoint`. Streams:
+    each JAX leaf is assembled from its torch tensors only when `openpi.write_params` stores it
+    (an `openpi.LazyLeaf`) and is released before the next, so the weights are never held
+    whole. Checks everything before writing; atomic like `export_checkpoint`.
     """
     plan = plan_torch_checkpoint(source, keep_extra, heads)
     out_dir = pathlib.Path(out_dir)
     if out_dir.exists() and not overwrite:
         raise CheckpointError(f"{out_dir}: already exists (pass --overwrite to replace it)")
-    flat, host = {}, jax.devices("cpu")[0]
-    with SafetensorsReader(plan.file) as reader:
-        for m in tqdm(plan.maps, desc="to-openpi", disable=not progress):
-            leaf = m.to_jax(reader.read)
-            # As jax.Array, orbax writes the tree without staging a second host copy of it.
-            flat[m.jax_path] = jax.device_put(leaf if dtype is None else leaf.astype(dtype), host)
-            del leaf
     assets = openpi.list_assets(plan.directory)
-    return openpi.write_checkpoint(out_dir, openpi.unflatten(flat), assets, overwrite=overwrite)
+    with SafetensorsReader(plan.file) as reader:
+        leaves = {m.jax_path: _lazy_leaf(m, reader, dtype) for m in plan.maps}
+        return openpi.write_checkpoint(
+            out_dir, openpi.unflatten(leaves), assets, overwrite=overwrite, progress=progress
+        )
+
+
+def _lazy_leaf(m: TensorMap, reader: SafetensorsReader, dtype) -> openpi.LazyLeaf:
+    """The JAX leaf of `m`, read from `reader` (cast to `dtype` unless None) when loaded."""
+    stored = reader.tensors[m.torch_names[0]][1]
+    out_dtype = stored if dtype is None else np.dtype(dtype)
+
+    def load() -> np.ndarray:
+        leaf = m.to_jax(reader.read)
+        return leaf if leaf.dtype == out_dtype else leaf.astype(out_dtype)
+
+    return openpi.LazyLeaf(m.jax_shape, out_dtype, load)
 
 
 @dataclasses.dataclass(frozen=True)
