@@ -2,8 +2,8 @@
 
 Runs `rolling_step` at pi0.5 size (as benchmarks/bench_rolling.py builds it) under
 `jax.profiler.trace`, reads the Perfetto JSON it writes, and prints per step: wall time, GPU busy
-time (the union of kernel intervals), the number of kernels, and the kernels that take the most
-time. Busy time well below wall time means launch gaps (host-bound); many kernels with small
+time (the union of kernel intervals), the host's dispatch time, the number of kernels, and the
+kernels that take the most time. Busy time well below wall time means launch gaps (host-bound); many kernels with small
 durations mean launch-latency-bound; a few long GEMMs mean bandwidth-bound.
 """
 
@@ -67,6 +67,7 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--top", type=int, default=12)
     parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
+    parser.add_argument("--hlo", help="file to write the compiled rolling step's optimised HLO to")
     args = parser.parse_args(argv)
 
     config = Pi0Config(pi05=True, action_horizon=10, offset_conditioning=True)
@@ -79,13 +80,18 @@ def main(argv=None) -> None:
     for _ in range(10):
         actions, state = policy.rolling_step(policy.params, state, context, delta, obs.state)
     actions.block_until_ready()
+    if args.hlo:
+        compiled = policy.rolling_step.lower(policy.params, state, context, delta, obs.state).compile()
+        with open(args.hlo, "w") as f:
+            f.write(compiled.as_text())
 
     trace_dir = tempfile.mkdtemp()
-    walls = []
+    walls, dispatches = [], []
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
         for _ in range(args.steps):
             start = time.perf_counter()
             actions, state = policy.rolling_step(policy.params, state, context, delta, obs.state)
+            dispatches.append((time.perf_counter() - start) * 1e3)
             actions.block_until_ready()
             walls.append((time.perf_counter() - start) * 1e3)
     events = gpu_kernel_events(trace_dir)
@@ -98,6 +104,7 @@ def main(argv=None) -> None:
     print(f"{jax.devices()[0].device_kind}; {steps} steps under jax.profiler.trace\n")
     print("| per step | value |\n| --- | ---: |")
     print(f"| wall ms (median) | {statistics.median(walls):.3f} |")
+    print(f"| host dispatch ms (median; the call's return, before the result) | {statistics.median(dispatches):.3f} |")
     print(f"| GPU busy ms | {busy_time_us(events) / steps / 1e3:.3f} |")
     print(f"| kernels | {len(events) / steps:.0f} |")
     print(f"| mean kernel us | {sum(e['dur'] for e in events) / max(len(events), 1):.2f} |\n")
