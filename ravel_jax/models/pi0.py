@@ -100,12 +100,17 @@ class Pi0(nnx.Module):
 
     def embed_prefix(self, obs) -> tuple[Array, Array, Array]:
         """Image tokens of every camera, then text. Returns tokens [B, P, D], input mask [B, P],
-        ar mask [P] (all False: the prefix attends bidirectionally)."""
-        tokens, masks = [], []
-        for key in self.config.image_keys:
-            image_tokens = self.PaliGemma.img(obs.images[key])
-            tokens.append(image_tokens)
-            masks.append(jnp.repeat(obs.image_masks[key][:, None], image_tokens.shape[1], axis=1))
+        ar mask [P] (all False: the prefix attends bidirectionally).
+
+        The cameras go through SigLIP as one batch of C * B images (one pass over its weights
+        instead of C; per image the same computation as openpi's camera-by-camera loop)."""
+        keys = self.config.image_keys
+        # image_tokens: [C * B, P_img, D] -> C arrays [B, P_img, D], in camera order
+        image_tokens = self.PaliGemma.img(jnp.concatenate([obs.images[k] for k in keys], axis=0))
+        tokens = list(jnp.split(image_tokens, len(keys), axis=0))
+        masks = [
+            jnp.repeat(obs.image_masks[k][:, None], image_tokens.shape[1], axis=1) for k in keys
+        ]
         tokens.append(self.PaliGemma.llm.embed(obs.tokenized_prompt))
         masks.append(obs.tokenized_prompt_mask)
         input_mask = jnp.concatenate(masks, axis=1)
