@@ -1,4 +1,4 @@
-"""Tests for ravel_jax/envs/expert.py: causality of the expert and its success on a small seed set."""
+"""Tests for ravel_jax/envs/expert.py: causality, interception, placing, and success on seeds."""
 
 import jax
 import jax.numpy as jnp
@@ -6,9 +6,12 @@ import numpy as np
 import pytest
 
 from ravel_jax.envs import DynamicObjectEnv, Expert, batch_rollout, make_task
+from ravel_jax.envs.expert import DESCEND, HOVER, LEAD_TIME, LOWER, RELEASE_HEIGHT, WALL_GAP
+from ravel_jax.envs.motion import RIM_X
+from ravel_jax.envs.scene import BIN_CENTER, BIN_INNER_HALF, BIN_WALL_HEIGHT
 
 EPISODES = 10
-THRESHOLD = 0.7
+THRESHOLD = 0.9
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +43,57 @@ def test_actions_depend_only_on_past_observations(env):
     a, b = jax.jit(run)(path), jax.jit(run)(future)
     np.testing.assert_array_equal(np.asarray(a[:8]), np.asarray(b[:8]))
     assert not np.allclose(np.asarray(a[8:]), np.asarray(b[8:]))
+
+
+def test_intercept_waits_for_the_rim_reflection(env):
+    """A ball 5 cm short of the rim, heading out at 0.3 m/s, is met on its way back.
+
+    Folded path x(tau) = 2 RIM_X - (0.4 + 0.3 tau); with the hand at the origin and
+    v_plan = 0.75 the first feasible tau is 0.56 s, so x = 0.332 (not a wait at the rim).
+    """
+    point = Expert(env)._intercept(jnp.array([0.4, 0.0]), jnp.array([0.3, 0.0]),
+                                   jnp.zeros(2), 0.75)
+    np.testing.assert_allclose(np.asarray(point), [2 * RIM_X - 0.4 - 0.3 * 0.56, 0.0], atol=1e-4)
+
+
+def test_hover_settles_on_the_lead_point_of_a_moving_ball(env):
+    """Above the lead point of a ball moving at 0.3 m/s, HOVER keeps the hand on that lead
+    point (matching the ball's velocity) and hands over to DESCEND, instead of sending it
+    further ahead of the ball."""
+    expert = Expert(env)
+    rest = float(env.rest_z[0])
+    v = jnp.array([0.3, 0.0, 0.0])
+    prev = jnp.array([[-0.2, 0.0, rest]])
+    pos = prev + v * env.dt
+    lead = pos[0, :2] + v[:2] * LEAD_TIME
+    obs = {"state": jnp.concatenate([lead, jnp.array([rest + 0.09, 0.0, 0.09])]),
+           "privileged/object_pos": pos, "privileged/object_yaw": jnp.zeros(1)}
+    memory = expert.init(jax.random.key(0), obs, jnp.int32(0))
+    memory = memory.replace(prev_pos=prev, vel=v[None], seen=jnp.bool_(True))
+    label, _, memory = jax.jit(expert.act)(memory, obs)
+    assert np.linalg.norm(np.asarray(label[:2] - lead)) < 0.015
+    assert int(memory.phase) == DESCEND
+
+
+def test_place_releases_against_the_downstream_wall():
+    """A ball seen moving along +y is released WALL_GAP short of the bin's +y wall."""
+    place_env = DynamicObjectEnv(make_task("catch_place", "test"), cameras=None)
+    expert = Expert(place_env)
+    rest = float(place_env.rest_z[0])
+    gripper = jnp.array([0.0, -0.3, 0.25, 0.0, 0.09])
+    obs = [{"state": gripper, "privileged/object_pos": jnp.array([[0.0, 0.01 * k, rest]]),
+            "privileged/object_yaw": jnp.zeros(1)} for k in range(4)]
+    memory = expert.init(jax.random.key(0), obs[0], jnp.int32(0))
+    act = jax.jit(expert.act)
+    for o in obs[1:]:
+        _, _, memory = act(memory, o)
+    assert int(memory.phase) == HOVER
+    np.testing.assert_allclose(np.asarray(memory.push_dir), [0.0, 1.0], atol=1e-5)
+    label, _, _ = act(memory.replace(phase=jnp.int32(LOWER)), obs[-1])
+    reach = BIN_INNER_HALF - rest - WALL_GAP
+    np.testing.assert_allclose(np.asarray(label[:3]),
+                               [BIN_CENTER[0], BIN_CENTER[1] + reach,
+                                BIN_WALL_HEIGHT + RELEASE_HEIGHT], atol=1e-5)
 
 
 def test_expert_succeeds_on_seeded_episodes(env):
