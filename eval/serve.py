@@ -21,6 +21,11 @@ def main(argv=None) -> None:
     parser.add_argument("--mode", choices=["sync", "rolling"], default="sync")
     parser.add_argument("--design", choices=["threads", "interleaved"], default="threads")
     parser.add_argument("--pieces", type=int, default=4, help="interleaved: prefill pieces")
+    parser.add_argument(
+        "--layout", choices=["serving", "stacked"], default="serving",
+        help="rolling: weight layout (serving: fused and unrolled, faster on a GPU; stacked: "
+        "openpi's arrays, its numerics bit for bit)",
+    )
     parser.add_argument("--actions-per-slot", type=int, default=1, help="rolling: h")
     parser.add_argument("--control-hz", type=float, default=30.0, help="rolling: rate p counts in")
     parser.add_argument("--delta0", type=float, default=0.0, help="rolling: temporal-offset bias")
@@ -50,6 +55,7 @@ def main(argv=None) -> None:
         runtime_config=runtime_config,
         actions_per_slot=args.actions_per_slot,
         pieces=args.pieces,
+        layout=args.layout,
         host=args.host,
         port=args.port,
         max_request_bytes=int(args.max_request_mb * 1024 * 1024),

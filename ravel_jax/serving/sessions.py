@@ -108,6 +108,7 @@ def policy_server(
     runtime_config: RuntimeConfig | None = None,
     actions_per_slot: int = 1,
     pieces: int = 4,
+    layout: str = "stacked",
     host: str = "127.0.0.1",
     port: int = 0,
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES,
@@ -117,7 +118,9 @@ def policy_server(
 
     Rolling mode: K = action_horizon / actions_per_slot slots of h = actions_per_slot actions;
     `pieces` is the interleaved design's prefill split (ignored by the threads design, which
-    encodes in one call). The metadata frame names the mode and its settings.
+    encodes in one call); `layout` the rolling kernels' weight layout ("stacked": openpi's arrays
+    and numerics; "serving": fused and unrolled, faster on a GPU, see `RollingPolicy`). The
+    metadata frame names the mode and its settings.
     """
     config = policy.model.config
     metadata = {
@@ -142,13 +145,14 @@ def policy_server(
                 f"{config.action_horizon}"
             )
         rolling_config = RollingConfig(config.action_horizon // actions_per_slot, actions_per_slot)
-        kernels = RuntimeKernels(policy.model, rolling_config, pieces)
+        kernels = RuntimeKernels(policy.model, rolling_config, pieces, layout)
         clock = MonotonicClock()
         if warmup:
             compile_loop(kernels, runtime_config)
         metadata.update(
             actions_per_reply=actions_per_slot,
             num_slots=rolling_config.num_slots,
+            layout=layout,
             design=runtime_config.design,
             control_hz=runtime_config.control_hz,
             delta0=runtime_config.delta0,
