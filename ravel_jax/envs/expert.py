@@ -14,6 +14,10 @@ Phases: HOVER (above the intercept point, open) -> DESCEND (track the lead point
 CLOSE (6 ticks) -> LIFT (verify the object rose with the hand, else RESET) -> CARRY (pick:
 to the retract pose; place: above the release point) -> LOWER -> RELEASE -> RISE -> next
 target or FINISH. RESET opens, rises and returns to HOVER (automatic retry after a miss).
+Grasp yaw: boxes square to their faces, capsules across their long axis, balls with the
+fingers closing along the estimated heading, so finger friction stops the ball's rolling (the
+finger contacts cannot brake a spin about their own normal, and a ball closed on across its
+heading goes on spinning between the fingers and slips out during the carry).
 Placing: an object set down on the table keeps being driven along its heading, so the release
 point is offset from the bin centre along the heading last seen before the grasp (push_dir),
 WALL_GAP short of the downstream wall: the object comes to rest against that wall at once
@@ -90,7 +94,7 @@ class Expert:
         shapes = [o.shape for o in task.scene.objects]
         self.yaw_symmetry = np.asarray([np.pi / 2 if s == "box" else np.pi for s in shapes],
                                        np.float32)
-        self.yaw_offset = np.asarray([0.0 if s == "box" else np.pi / 2 for s in shapes],
+        self.yaw_offset = np.asarray([np.pi / 2 if s == "capsule" else 0.0 for s in shapes],
                                      np.float32)
         self.follows_velocity = np.asarray([s == "sphere" for s in shapes])
 
@@ -143,10 +147,15 @@ class Expert:
         return pred[j]
 
     def _grasp_yaw(self, c, obj_yaw, v, gripper_yaw):
+        """Gripper yaw [] for object slot c: obj_yaw [O], velocity v [3], current yaw [] (rad).
+
+        The nearest yaw, modulo the grasp's symmetry, to the object's yaw plus its offset, or
+        for a ball to its heading (a still ball keeps the current yaw).
+        """
         heading = jnp.arctan2(v[1], v[0])
-        moving = jnp.linalg.norm(v) > 0.03
+        moving = jnp.linalg.norm(v) > MOVING_SPEED
         base = jnp.where(jnp.asarray(self.follows_velocity)[c],
-                         jnp.where(moving, heading, gripper_yaw - np.pi / 2),
+                         jnp.where(moving, heading, gripper_yaw),
                          obj_yaw[c])
         want = base + jnp.asarray(self.yaw_offset)[c]
         sym = jnp.asarray(self.yaw_symmetry)[c]
