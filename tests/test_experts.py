@@ -96,6 +96,17 @@ def test_place_releases_against_the_downstream_wall():
                                 BIN_WALL_HEIGHT + RELEASE_HEIGHT], atol=1e-5)
 
 
+def test_ball_grasp_yaw_closes_along_the_heading_to_pick_and_across_it_to_place(env):
+    """Ball heading +y, hand at yaw 0.1: pick closes along y (yaw pi/2), place along x (0);
+    a still ball keeps the hand's yaw."""
+    place = Expert(DynamicObjectEnv(make_task("catch_place", "test"), cameras=None))
+    yaw0, heading = jnp.zeros(1), jnp.array([0.0, 0.2, 0.0])
+    for expert, want in ((Expert(env), np.pi / 2), (place, 0.0)):
+        moving = expert._grasp_yaw(0, yaw0, heading, jnp.float32(0.1))
+        still = expert._grasp_yaw(0, yaw0, jnp.zeros(3), jnp.float32(0.1))
+        np.testing.assert_allclose([float(moving), float(still)], [want, 0.1], atol=1e-6)
+
+
 def test_expert_succeeds_on_seeded_episodes(env):
     rngs = jax.random.split(jax.random.key(0), EPISODES)
     state, memory, trajectory = batch_rollout(env, Expert(env), rngs, env.task.timeout)

@@ -14,10 +14,12 @@ Phases: HOVER (above the intercept point, open) -> DESCEND (track the lead point
 CLOSE (6 ticks) -> LIFT (verify the object rose with the hand, else RESET) -> CARRY (pick:
 to the retract pose; place: above the release point) -> LOWER -> RELEASE -> RISE -> next
 target or FINISH. RESET opens, rises and returns to HOVER (automatic retry after a miss).
-Grasp yaw: boxes square to their faces, capsules across their long axis, balls with the
-fingers closing along the estimated heading, so finger friction stops the ball's rolling (the
-finger contacts cannot brake a spin about their own normal, and a ball closed on across its
-heading goes on spinning between the fingers and slips out during the carry).
+Grasp yaw: boxes square to their faces, capsules across their long axis. To pick a ball the
+fingers close along its estimated heading, so finger friction stops its rolling (the contacts
+cannot brake a spin about their own normal: a ball closed on across its heading goes on
+spinning between the fingers and was often flung out during the long carry to the retract
+pose). To place one they close across the heading, which measured better on the short carry
+to the bin (catch_place 0.90 against 0.82, sequential_place 0.75 against 0.65, 100 test seeds).
 Placing: an object set down on the table keeps being driven along its heading, so the release
 point is offset from the bin centre along the heading last seen before the grasp (push_dir),
 WALL_GAP short of the downstream wall: the object comes to rest against that wall at once
@@ -94,8 +96,9 @@ class Expert:
         shapes = [o.shape for o in task.scene.objects]
         self.yaw_symmetry = np.asarray([np.pi / 2 if s == "box" else np.pi for s in shapes],
                                        np.float32)
-        self.yaw_offset = np.asarray([np.pi / 2 if s == "capsule" else 0.0 for s in shapes],
-                                     np.float32)
+        ball_offset = np.pi / 2 if self.goal == "place" else 0.0
+        offsets = {"box": 0.0, "capsule": np.pi / 2, "sphere": ball_offset}
+        self.yaw_offset = np.asarray([offsets[s] for s in shapes], np.float32)
         self.follows_velocity = np.asarray([s == "sphere" for s in shapes])
 
     def init(self, rng: jax.Array, obs: dict, target: jax.Array) -> ExpertState:
@@ -149,13 +152,13 @@ class Expert:
     def _grasp_yaw(self, c, obj_yaw, v, gripper_yaw):
         """Gripper yaw [] for object slot c: obj_yaw [O], velocity v [3], current yaw [] (rad).
 
-        The nearest yaw, modulo the grasp's symmetry, to the object's yaw plus its offset, or
-        for a ball to its heading (a still ball keeps the current yaw).
+        The nearest yaw, modulo the grasp's symmetry, to the object's yaw (a ball: its heading)
+        plus the shape's offset; a still ball keeps the current yaw.
         """
         heading = jnp.arctan2(v[1], v[0])
         moving = jnp.linalg.norm(v) > MOVING_SPEED
         base = jnp.where(jnp.asarray(self.follows_velocity)[c],
-                         jnp.where(moving, heading, gripper_yaw),
+                         jnp.where(moving, heading, gripper_yaw - jnp.asarray(self.yaw_offset)[c]),
                          obj_yaw[c])
         want = base + jnp.asarray(self.yaw_offset)[c]
         sym = jnp.asarray(self.yaw_symmetry)[c]
