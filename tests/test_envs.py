@@ -10,7 +10,7 @@ import pytest
 from mujoco import mjx
 
 from ravel_jax.envs import FAMILIES, TASKS, DynamicObjectEnv, make_task
-from ravel_jax.envs.env import HOLD_TICKS
+from ravel_jax.envs.env import HOLD_TICKS, rotate_by_quat
 from ravel_jax.envs.motion import MotionParams
 from ravel_jax.envs.sampling import sample_episode
 from ravel_jax.envs.scene import BIN_CENTER, RETRACT_POS
@@ -91,18 +91,24 @@ def turn_env():
     return DynamicObjectEnv(dataclasses.replace(base, motion=motion), cameras=None)
 
 
-@pytest.fixture(scope="module")
-def rollout_fn(turn_env):
+def parked_rollout(env, ticks):
+    """rng -> (object positions [T, O, 3], qvel [T, nv]) over `ticks` ticks, gripper parked."""
+
     def rollout(rng):
-        state = turn_env.reset(rng)
+        state = env.reset(rng)
 
         def tick(s, _):
-            s = turn_env.step(s, PARK)
+            s = env.step(s, PARK)
             return s, (s.obs["privileged/object_pos"], s.data.qvel)
 
-        return jax.lax.scan(tick, state, None, length=40)[1]
+        return jax.lax.scan(tick, state, None, length=ticks)[1]
 
     return rollout
+
+
+@pytest.fixture(scope="module")
+def rollout_fn(turn_env):
+    return parked_rollout(turn_env, 40)
 
 
 def test_same_rng_same_trajectory_and_vmap_equals_loop(rollout_fn):
@@ -134,3 +140,34 @@ def test_object_speed_and_turn_follow_the_profile(rollout_fn, turn_env):
     # the heading is unchanged until the configured turn time
     assert np.all(np.abs(np.angle(np.exp(1j * (heading[8:24] - before)))) < 0.05)
     assert HOLD_TICKS == 10
+
+
+def test_object_angular_velocity_is_reported_in_the_world_frame(turn_env):
+    # A free joint's qvel holds body-frame angular velocity: a body turned +90 deg about x
+    # spinning about its own z spins about the world's -y.
+    half = math.sqrt(0.5)
+    np.testing.assert_allclose(
+        np.asarray(rotate_by_quat(jnp.array([half, half, 0.0, 0.0]), jnp.array([0.0, 0.0, 1.0]))),
+        [0.0, -1.0, 0.0], atol=1e-6,
+    )
+    data = mjx.make_data(turn_env.mj_model)
+    qpos_at, qvel_at = turn_env.scene.object_qpos[0], turn_env.scene.object_qvel[0]
+    data = data.replace(
+        qpos=data.qpos.at[qpos_at + 3 : qpos_at + 7].set(jnp.array([half, half, 0.0, 0.0])),
+        qvel=data.qvel.at[qvel_at : qvel_at + 6].set(jnp.array([0.1, 0.2, 0.3, 0.0, 0.0, 2.0])),
+    )
+    lin, ang = turn_env.object_vel(data)
+    np.testing.assert_allclose(np.asarray(lin[0]), [0.1, 0.2, 0.3], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(ang[0]), [0.0, -2.0, 0.0], atol=1e-6)
+
+
+def test_a_rolling_ball_does_not_spin_up(turn_env):
+    # The servo's yaw damping once read body-frame spin as world-frame spin, which fed a rolling
+    # ball's spin back until contact flung it away; rolling at SPEED on radius r spins at SPEED / r.
+    ball = turn_env.task.scene.objects[0]
+    assert ball.shape == "sphere"
+    # 80 ticks: with the old damping the spin passed 4x rolling by tick 50 and 1e6 rad/s by 120
+    _, qvel = jax.jit(parked_rollout(turn_env, 80))(jax.random.key(11))
+    at = turn_env.scene.object_qvel[0]
+    spin = np.linalg.norm(np.asarray(qvel)[:, at + 3 : at + 6], axis=-1)
+    assert spin.max() < 2 * SPEED / ball.size[0], (spin.max(), SPEED / ball.size[0])

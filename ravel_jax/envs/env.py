@@ -70,6 +70,13 @@ class State:
     info: dict
 
 
+def rotate_by_quat(quat: jax.Array, v: jax.Array) -> jax.Array:
+    """v [..., 3] rotated by the unit quaternions quat [..., 4] (wxyz): R(quat) @ v."""
+    w, axis = quat[..., :1], quat[..., 1:]
+    t = 2.0 * jnp.cross(axis, v)
+    return v + w * t + jnp.cross(axis, t)
+
+
 class DynamicObjectEnv:
     """One task of the registry as a functional env.
 
@@ -111,11 +118,15 @@ class DynamicObjectEnv:
         """Object orientations [O, 4] (wxyz)."""
         return jnp.stack([data.qpos[a + 3 : a + 7] for a in self.scene.object_qpos])
 
-    def object_vel(self, data: mjx.Data) -> jax.Array:
-        """Object linear velocities [O, 3] and angular velocities [O, 3] (world frame)."""
+    def object_vel(self, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
+        """Object linear velocities [O, 3] and angular velocities [O, 3], both in the world frame.
+
+        A free joint's qvel holds the linear velocity in the world frame but the angular
+        velocity in the body frame; the latter is rotated by the object's orientation here.
+        """
         lin = jnp.stack([data.qvel[a : a + 3] for a in self.scene.object_qvel])
-        ang = jnp.stack([data.qvel[a + 3 : a + 6] for a in self.scene.object_qvel])
-        return lin, ang
+        ang_body = jnp.stack([data.qvel[a + 3 : a + 6] for a in self.scene.object_qvel])
+        return lin, rotate_by_quat(self.object_quat(data), ang_body)
 
     def gripper_state(self, data: mjx.Data) -> jax.Array:
         """[5]: grasp point xyz, yaw, finger opening (sum of both finger slides, m)."""
