@@ -19,7 +19,9 @@ fingers close along its estimated heading, so finger friction stops its rolling 
 cannot brake a spin about their own normal: a ball closed on across its heading goes on
 spinning between the fingers and was often flung out during the long carry to the retract
 pose). To place one they close across the heading, which measured better on the short carry
-to the bin (catch_place 0.90 against 0.82, sequential_place 0.75 against 0.65, 100 test seeds).
+to the bin (catch_place 0.90 against 0.82, sequential_place 0.75 against 0.65, 100 test seeds,
+measured before the env's spin damping was fixed; with it, across the heading gives 1.00 and
+0.98, benchmarks/RESULTS.md).
 Placing: an object set down on the table keeps being driven along its heading, so the release
 point is offset from the bin centre along the heading last seen before the grasp (push_dir),
 WALL_GAP short of the downstream wall: the object comes to rest against that wall at once
