@@ -133,10 +133,12 @@ def test_pieces_reproduce_the_prefill(model):
         return model.prefill(obs), pieced
 
     reference, pieced = contexts(params)
+    # float32; the prefill runs all cameras as one SigLIP batch, a piece only its own, and the
+    # batch size changes the GEMMs' rounding (about 1e-6 here).
     for context in pieced:
         np.testing.assert_array_equal(context.prefix_mask, reference.prefix_mask)
-        np.testing.assert_allclose(context.kv_cache.k, reference.kv_cache.k, atol=1e-6, rtol=0)
-        np.testing.assert_allclose(context.kv_cache.v, reference.kv_cache.v, atol=1e-6, rtol=0)
+        np.testing.assert_allclose(context.kv_cache.k, reference.kv_cache.k, atol=1e-5, rtol=0)
+        np.testing.assert_allclose(context.kv_cache.v, reference.kv_cache.v, atol=1e-5, rtol=0)
 
 
 def test_plan_rejects_piece_counts_outside_the_units(model):

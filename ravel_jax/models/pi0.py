@@ -98,18 +98,21 @@ class Pi0(nnx.Module):
 
     # -- prefix ------------------------------------------------------------------------------
 
+    def embed_images(self, images: Sequence[Array]) -> list[Array]:
+        """SigLIP tokens [B, P_img, D] of each of C camera batches images[c] [B, 224, 224, 3].
+
+        The C batches go through SigLIP as one batch of C * B images: one pass over its weights
+        instead of C, per image the computation of openpi's camera-by-camera loop."""
+        tokens = self.PaliGemma.img(jnp.concatenate(list(images), axis=0))
+        return list(jnp.split(tokens, len(images), axis=0))
+
     def embed_prefix(self, obs) -> tuple[Array, Array, Array]:
         """Image tokens of every camera, then text. Returns tokens [B, P, D], input mask [B, P],
-        ar mask [P] (all False: the prefix attends bidirectionally).
-
-        The cameras go through SigLIP as one batch of C * B images (one pass over its weights
-        instead of C; per image the same computation as openpi's camera-by-camera loop)."""
+        ar mask [P] (all False: the prefix attends bidirectionally)."""
         keys = self.config.image_keys
-        # image_tokens: [C * B, P_img, D] -> C arrays [B, P_img, D], in camera order
-        image_tokens = self.PaliGemma.img(jnp.concatenate([obs.images[k] for k in keys], axis=0))
-        tokens = list(jnp.split(image_tokens, len(keys), axis=0))
+        tokens = self.embed_images([obs.images[k] for k in keys])
         masks = [
-            jnp.repeat(obs.image_masks[k][:, None], image_tokens.shape[1], axis=1) for k in keys
+            jnp.repeat(obs.image_masks[k][:, None], t.shape[1], axis=1) for k, t in zip(keys, tokens)
         ]
         tokens.append(self.PaliGemma.llm.embed(obs.tokenized_prompt))
         masks.append(obs.tokenized_prompt_mask)

@@ -117,10 +117,13 @@ def run_piece(model: Pi0, piece: Piece, carry: PrefillCarry, obs) -> PrefillCarr
     llm = model.PaliGemma.llm
     n = config.vision.num_patches
     tokens = carry.tokens
-    for key in piece.cameras:
-        offset = config.image_keys.index(key) * n
-        image_tokens = model.PaliGemma.img(obs.images[key]).astype(llm.dtype)
-        tokens = jax.lax.dynamic_update_slice_in_dim(tokens, image_tokens, offset, axis=1)
+    if piece.cameras:
+        per_camera = model.embed_images([obs.images[key] for key in piece.cameras])
+        for key, image_tokens in zip(piece.cameras, per_camera):
+            offset = config.image_keys.index(key) * n
+            tokens = jax.lax.dynamic_update_slice_in_dim(
+                tokens, image_tokens.astype(llm.dtype), offset, axis=1
+            )
     k, v = carry.k, carry.v
     if piece.layers is not None:
         start, stop = piece.layers
