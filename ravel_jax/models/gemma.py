@@ -83,11 +83,11 @@ class AdaRMSNorm(nnx.Module):
         """Dense_0(cond) in `dtype`: [*stack, *cond.shape[:-1], 3D] (all layers of a stack at once)."""
         if cond is None:
             raise ValueError("adaRMS needs a conditioning vector (the flow-time embedding)")
+        if self.Dense_0.kernel.ndim == 2:
+            return self.Dense_0(cond, dtype=dtype)
         kernel = self.Dense_0.kernel[...].astype(dtype)
         bias = self.Dense_0.bias[...].astype(dtype)
         cond = cond.astype(dtype)
-        if kernel.ndim == 2:
-            return jnp.dot(cond, kernel) + bias
         # Stacked [L, C, 3D]: a GEMM batched over layers reads the stack in place.
         depth, width = kernel.shape[0], cond.shape[-1]
         rows = jnp.broadcast_to(cond.reshape(1, -1, width), (depth, cond.size // width, width))
