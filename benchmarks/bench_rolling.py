@@ -11,7 +11,8 @@ Timed (host clock around each call, `block_until_ready`, after warm-up):
   sync_rolling_10         the paper's synchronous protocol: prefill + 10 rolling updates, one call
   first_action_rolling    encode_context then one rolling_step (first action available)
   first_action_full       = sync_full_10 (its first action is there only at the end)
-  siglip_x3, llm_prefill  the prefill's two parts, for the profile
+  siglip_x3, llm_prefill  the prefill's two parts, for the profile (SigLIP over the 3 cameras
+                          as one batch, as the prefill runs it)
 
 For every compiled function the XLA cost analysis gives FLOPs and bytes, and with them the
 roofline time at the card's nominal peaks (the profile of where time goes). Prints a table and,
@@ -147,8 +148,7 @@ def main(argv=None) -> None:
 
     @jax.jit
     def siglip_x3(params, obs):
-        img = merge(params).PaliGemma.img
-        return [img(obs.images[k]) for k in model_config.image_keys]
+        return merge(params).embed_images([obs.images[k] for k in model_config.image_keys])
 
     @jax.jit
     def llm_prefill(params, prefix_tokens, input_mask):
@@ -234,9 +234,13 @@ def main(argv=None) -> None:
         "| what | median ms | P95 ms | max ms | ratio | GFLOP | MB accessed | roofline ms |\n"
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
     )
+    summary = {
+        name: {"median": statistics.median(ms), "p95": float(np.percentile(ms, 95)), "max": max(ms)}
+        for name, (ms, _) in rows.items()
+    }
     lines = []
-    for name, (ms, flops_bytes) in rows.items():
-        median, p95, worst = statistics.median(ms), float(np.percentile(ms, 95)), max(ms)
+    for name, (_, flops_bytes) in rows.items():
+        median, p95, worst = (summary[name][k] for k in ("median", "p95", "max"))
         if flops_bytes is None:
             extra = "| | |"
         else:
@@ -254,10 +258,6 @@ def main(argv=None) -> None:
         with open(args.results, "a") as f:
             f.write(table)
     if args.json:
-        summary = {
-            name: {"median": statistics.median(ms), "p95": float(np.percentile(ms, 95)), "max": max(ms)}
-            for name, (ms, _) in rows.items()
-        }
         with open(args.json, "w") as f:
             json.dump(summary, f)
 
