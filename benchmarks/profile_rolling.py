@@ -1,10 +1,11 @@
-"""Where a rolling step's time goes: a JAX profiler trace of N steps, summarised from its GPU events.
+"""Where a rolling step's time goes: a JAX profiler trace of N calls, summarised from its GPU events.
 
-Runs `rolling_step` at pi0.5 size (as benchmarks/bench_rolling.py builds it) under
-`jax.profiler.trace`, reads the Perfetto JSON it writes, and prints per step: wall time, GPU busy
-time (the union of kernel intervals), the host's dispatch time, the number of kernels, and the
-kernels that take the most time. Busy time well below wall time means launch gaps (host-bound); many kernels with small
-durations mean launch-latency-bound; a few long GEMMs mean bandwidth-bound.
+Runs `rolling_step` (or, with --function encode_context, the VLM prefill) at pi0.5 size as
+benchmarks/bench_rolling.py builds it, under `jax.profiler.trace`, reads the Perfetto JSON it
+writes, and prints per call: wall time, GPU busy time (the union of kernel intervals), the host's
+dispatch time, the number of kernels, and the kernels that take the most time. Busy time well
+below wall time means launch gaps (host-bound); many kernels with small durations mean
+launch-latency-bound; a few long GEMMs mean bandwidth-bound.
 """
 
 from __future__ import annotations
@@ -22,8 +23,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from bench_rolling import random_observation, random_params
-from ravel_jax.config import Pi0Config
+from bench_rolling import benchmark_model_config, random_observation, random_params
 from ravel_jax.rolling import RollingConfig, RollingPolicy, temporal_offset
 
 
@@ -67,32 +67,45 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--top", type=int, default=12)
     parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
-    parser.add_argument("--hlo", help="file to write the compiled rolling step's optimised HLO to")
+    parser.add_argument("--function", choices=["rolling_step", "encode_context"], default="rolling_step")
+    parser.add_argument("--hlo", help="file to write the compiled function's optimised HLO to")
     args = parser.parse_args(argv)
 
-    config = Pi0Config(pi05=True, action_horizon=10, offset_conditioning=True)
+    config = benchmark_model_config(horizon=10, text_tokens=200, small=False)
     graphdef, params = random_params(config, seed=0)
     policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), args.layout)
     obs = random_observation(config, 1)
     context = jax.block_until_ready(policy.encode_context(policy.params, obs))
     delta = temporal_offset(jnp.array([3]), 10)
     state = policy.init_state(jax.random.key(0), 1)
+    carry = {"state": state}
+
+    if args.function == "rolling_step":
+        fn, fn_args = policy.rolling_step, lambda: (policy.params, carry["state"], context, delta, obs.state)
+
+        def call():
+            actions, carry["state"] = fn(*fn_args())
+            return actions
+    else:
+        fn, fn_args = policy.encode_context, lambda: (policy.params, obs)
+
+        def call():
+            return fn(*fn_args())
+
     for _ in range(10):
-        actions, state = policy.rolling_step(policy.params, state, context, delta, obs.state)
-    actions.block_until_ready()
+        jax.block_until_ready(call())
     if args.hlo:
-        compiled = policy.rolling_step.lower(policy.params, state, context, delta, obs.state).compile()
         with open(args.hlo, "w") as f:
-            f.write(compiled.as_text())
+            f.write(fn.lower(*fn_args()).compile().as_text())
 
     trace_dir = tempfile.mkdtemp()
     walls, dispatches = [], []
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
         for _ in range(args.steps):
             start = time.perf_counter()
-            actions, state = policy.rolling_step(policy.params, state, context, delta, obs.state)
+            out = call()
             dispatches.append((time.perf_counter() - start) * 1e3)
-            actions.block_until_ready()
+            jax.block_until_ready(out)
             walls.append((time.perf_counter() - start) * 1e3)
     events = gpu_kernel_events(trace_dir)
     by_name = collections.defaultdict(lambda: [0, 0.0])
@@ -100,15 +113,15 @@ def main(argv=None) -> None:
         by_name[e["name"]][0] += 1
         by_name[e["name"]][1] += e["dur"]
     steps = args.steps
-    print(f"\n### Rolling-step profile ({args.layout} layout)\n")
-    print(f"{jax.devices()[0].device_kind}; {steps} steps under jax.profiler.trace\n")
-    print("| per step | value |\n| --- | ---: |")
+    print(f"\n### {args.function} profile ({args.layout} layout)\n")
+    print(f"{jax.devices()[0].device_kind}; {steps} calls under jax.profiler.trace\n")
+    print("| per call | value |\n| --- | ---: |")
     print(f"| wall ms (median) | {statistics.median(walls):.3f} |")
     print(f"| host dispatch ms (median; the call's return, before the result) | {statistics.median(dispatches):.3f} |")
     print(f"| GPU busy ms | {busy_time_us(events) / steps / 1e3:.3f} |")
     print(f"| kernels | {len(events) / steps:.0f} |")
     print(f"| mean kernel us | {sum(e['dur'] for e in events) / max(len(events), 1):.2f} |\n")
-    print("| kernel | per step | us per step |\n| --- | ---: | ---: |")
+    print("| kernel | per call | us per call |\n| --- | ---: | ---: |")
     top = sorted(by_name.items(), key=lambda kv: -kv[1][1])[: args.top]
     for name, (count, dur) in top:
         print(f"| {name[:80]} | {count / steps:.1f} | {dur / steps:.1f} |")
