@@ -258,11 +258,11 @@ def test_interleaved_refreshes_the_context_every_n_ticks(kernels):
     loop.start()
     run = run_fixed_rate(loop, 8, lambda k, slot: loop.observe(frames[k + 1]))
     loop.close()
-    # Two pieces: the context of the frame seen at tick 2j is published at the end of tick
-    # 2j + 1 and used at ticks 2j + 2 and 2j + 3, with p = 2 and 3.
-    assert [d.record.offset for d in run.dispatches] == [0, 1, 2, 3, 2, 3, 2, 3]
+    # Two pieces: the context of the frame seen at tick 2j is finished in tick 2j + 1, whose
+    # own rolling update already uses it (p = 1), and used again at tick 2j + 2 (p = 2).
+    assert [d.record.offset for d in run.dispatches] == [0, 1, 2, 1, 2, 1, 2, 1]
     sources = [round(d.record.source_obs_time, 6) for d in run.dispatches]
-    assert sources == [0.0, 0.0, 0.0, 0.0, 0.2, 0.2, 0.4, 0.4]
+    assert sources == [0.0, 0.0, 0.0, 0.2, 0.2, 0.4, 0.4, 0.6]
     published = loop.contexts.latest()
     assert published.obs_seq == 7  # frames[7], observed before tick 6, finished at tick 7
     reference = kernels.encode(kernels.params, frames[7])
@@ -270,7 +270,30 @@ def test_interleaved_refreshes_the_context_every_n_ticks(kernels):
     summary = loop.timing.summary()
     assert summary["misses"] == 0 and run.skipped == 0
     assert math.isclose(summary["rate_hz"], HZ, rel_tol=1e-9)
-    assert math.isclose(summary["age_p50"], 200.0, rel_tol=1e-9)  # ages 0, 100, 200, 300, 200, ...
+    assert math.isclose(summary["age_p50"], 100.0, rel_tol=1e-9)  # ages 0, 100, 200, 100, 200, ...
+
+
+def copied(tree):
+    """A fresh copy of every array (the kernels donate the rolling state)."""
+    return jax.tree.map(lambda x: jnp.array(x, copy=True), tree)
+
+
+def test_finishing_tick_steps_against_the_context_it_finishes(kernels):
+    config = kernels.model_config
+    params = kernels.params
+    obs, other = observation(config, 11), observation(config, 12)
+    delta = jnp.full((1,), 0.1, jnp.float32)
+    state = kernels.init_state(jax.random.key(3), 1, obs.state)
+    carry = kernels.piece_only(0)(params, None, obs)
+    actions, _, context = kernels.finishing_tick(params, carry, obs, copied(state), delta, obs.state)
+    reference = kernels.encode(params, obs)
+    expected, _ = kernels.step(params, copied(state), reference, delta, obs.state)
+    stale, _ = kernels.step(params, copied(state), kernels.encode(params, other), delta, obs.state)
+    np.testing.assert_allclose(context.kv_cache.v, reference.kv_cache.v, atol=1e-5, rtol=0)
+    # Pieces round like the whole prefill to ~1e-6 (see the interleaving test above); the
+    # context of another observation moves the actions by far more.
+    np.testing.assert_allclose(actions, expected, atol=1e-5, rtol=0)
+    assert np.abs(np.asarray(stale) - np.asarray(expected)).max() > 1e-3
 
 
 class SlowLoop:

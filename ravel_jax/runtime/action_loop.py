@@ -13,7 +13,9 @@ Designs (DESIGN.md section 4), `RuntimeConfig.design`:
     its last is there, and publishes the context; ticks never wait for it.
   "interleaved": no thread; each tick runs one piece of the prefill of the newest observation
     next to its rolling update, in one jitted call (`RuntimeKernels.piece_tick`), so a context
-    is published every `pieces` ticks while observations keep coming.
+    is published every `pieces` ticks while observations keep coming. The tick that runs the
+    last piece steps against the context it has just finished (`finishing_tick`), so with N
+    pieces a context is used at offsets N - 1 .. 2N - 2.
 
 Faults: a slow or failed encode leaves the last context in use, so p keeps growing. Once
 p > max_offset the loop holds: it re-dispatches the last action (with its original source
@@ -170,9 +172,10 @@ class ActionLoop:
 
     # -- the tick -------------------------------------------------------------------------------
 
-    def offset_steps(self, now: float, published: PublishedContext) -> int:
-        """p: the context's age at `now` in control steps (nearest integer, >= 0)."""
-        return max(0, int(round((now - published.obs_time) * self.config.control_hz)))
+    def offset_steps(self, now: float, obs_time: float) -> int:
+        """p: the age at `now` of a context of the observation received at `obs_time`, in
+        control steps (nearest integer, >= 0)."""
+        return max(0, int(round((now - obs_time) * self.config.control_hz)))
 
     def tick(self, scheduled_at: float | None = None, deadline: float | None = None) -> Dispatch:
         """One control tick; returns the dispatched action (stepped, or the last one held)."""
@@ -181,10 +184,12 @@ class ActionLoop:
         started = self.clock.now()
         published = self.contexts.latest()
         newest = self.observations.latest()
-        p = self.offset_steps(started, published)
-        hold = self._last is not None and p > self.config.max_offset
         job = self._next_job(newest)
-        if hold:
+        # The tick that finishes an interleaved prefill steps against the context it finishes.
+        finishing = job is not None and job.piece == len(self.kernels.pieces) - 1
+        source_time = job.source.timestamp if finishing else published.obs_time
+        p = self.offset_steps(started, source_time)
+        if self._last is not None and p > self.config.max_offset:
             reason = self._hold_reason(p, published)
             if job is not None:
                 self._advance_only(job)
@@ -194,24 +199,30 @@ class ActionLoop:
             log.info(
                 "action loop: stepping again at tick %d after holding %d ticks (context of "
                 "observation %d, p = %d)",
-                self._ticks, self._ticks - self._held_since, published.obs_seq, p,
+                self._ticks, self._ticks - self._held_since,
+                job.source.seq if finishing else published.obs_seq, p,
             )
             self._held_since = None
         delta = self._delta(p, newest.obs.batch_size)
+        params = self.kernels.params
         if job is None:
             actions, self._state = self.kernels.step(
-                self.kernels.params, self._state, published.context, delta, newest.obs.state,
+                params, self._state, published.context, delta, newest.obs.state, newest.fop_obs
+            )
+        elif finishing:
+            actions, self._state, context = self.kernels.finishing_tick(
+                params, job.carry, job.source.obs, self._state, delta, newest.obs.state,
                 newest.fop_obs,
             )
-            actions = np.asarray(actions)
+            self._finish_piece(job, context)
         else:
-            actions, self._state, out = self.kernels.piece_tick(job.piece)(
-                self.kernels.params, job.carry, job.source.obs, self._state, published.context,
-                delta, newest.obs.state, newest.fop_obs,
+            actions, self._state, job.carry = self.kernels.piece_tick(job.piece)(
+                params, job.carry, job.source.obs, self._state, published.context, delta,
+                newest.obs.state, newest.fop_obs,
             )
-            actions = np.asarray(actions)
-            self._finish_piece(job, out)
-        record = self._record(started, published.obs_time, p, False, scheduled_at, deadline)
+            job.piece += 1
+        actions = np.asarray(actions)
+        record = self._record(started, source_time, p, False, scheduled_at, deadline)
         self._last = Dispatch(actions, record)
         return self._last
 

@@ -5,16 +5,26 @@
     step(params, state, context, delta, robot_state, fop_obs)   one rolling update,
         -> (actions [B, h, A], state)                              `RollingPolicy.rolling_step`
     piece_tick(i)(params, carry, obs, state, context, delta, robot_state, fop_obs)
-        -> (actions [B, h, A], state, carry or PrefixContext)   the interleaved design: prefill
-                                                                  piece i and one rolling update
-                                                                  in one call; the last piece
-                                                                  returns the finished context
+        -> (actions [B, h, A], state, carry)                    the interleaved design: prefill
+                                                                  piece i (all but the last) and
+                                                                  one rolling update against the
+                                                                  published context, in one call
+    finishing_tick(params, carry, obs, state, delta, robot_state, fop_obs)
+        -> (actions [B, h, A], state, PrefixContext)            the last piece, then the rolling
+                                                                  update against the context it
+                                                                  just finished (delta: that
+                                                                  context's offset)
     piece_only(i)(params, carry, obs) -> carry or PrefixContext  piece i alone (while the loop
                                                                   holds its last action)
 
 Piece 0 starts a fresh carry (its `carry` argument is ignored: pass None). The rolling state and
-the carry (except into the last piece) are donated; a context is never donated, so a published one stays valid while the
-next is built. Shapes are fixed, so each function traces once per piece.
+the carry (except into the last piece) are donated; a context is never donated, so a published
+one stays valid while the next is built. Shapes are fixed, so each function traces once per
+piece.
+
+The finishing tick hands its context to its own rolling update instead of publishing it for the
+next tick: on one device stream the update runs after the piece either way, and the action it
+releases is conditioned on an observation one tick younger.
 """
 
 from __future__ import annotations
@@ -50,15 +60,21 @@ class RuntimeKernels:
         def make_tick(i):
             def tick(params, carry, obs, state, context, delta, robot_state, fop_obs=None):
                 model = merge(params)
-                out = advance(model, i, carry, obs)
+                carry = advance(model, i, carry, obs)
                 actions, state = rolling_update(
                     model, rolling_config, state, context, robot_state, delta, fop_obs
                 )
-                return actions, state, out
+                return actions, state, carry
 
-            # The last piece's carry becomes the context; its token stream has no output to
-            # reuse, so only the pieces before it donate the carry.
-            return jax.jit(tick, donate_argnums=(1, 3) if i < last else 3)
+            return jax.jit(tick, donate_argnums=(1, 3))
+
+        def finishing_tick(params, carry, obs, state, delta, robot_state, fop_obs=None):
+            model = merge(params)
+            context = advance(model, last, carry, obs)
+            actions, state = rolling_update(
+                model, rolling_config, state, context, robot_state, delta, fop_obs
+            )
+            return actions, state, context
 
         def make_only(i):
             def only(params, carry, obs):
@@ -66,10 +82,18 @@ class RuntimeKernels:
 
             return jax.jit(only, donate_argnums=1 if i < last else ())
 
-        self._ticks = [make_tick(i) for i in range(len(self.pieces))]
+        self._ticks = [make_tick(i) for i in range(last)]
+        # The last carry becomes the context; its token stream has no output to reuse, so the
+        # carry into the last piece is not donated.
+        self.finishing_tick = jax.jit(finishing_tick, donate_argnums=3)
         self._only = [make_only(i) for i in range(len(self.pieces))]
 
     def piece_tick(self, i: int):
+        """The tick of piece i < len(pieces) - 1 (the last piece runs in `finishing_tick`)."""
+        if not 0 <= i < len(self._ticks):
+            raise IndexError(
+                f"piece_tick takes pieces 0..{len(self._ticks) - 1}; the last runs in finishing_tick"
+            )
         return self._ticks[i]
 
     def piece_only(self, i: int):
