@@ -14,7 +14,14 @@ from ravel_jax.observation import Observation
 
 @pytest.fixture(scope="module")
 def model():
-    return fixture_config(dtype="float32").create(nnx.Rngs(5))
+    """The fixture-size model with every parameter random (biases and zero-initialised layers
+    too, so that a misplaced bias column or modulation would show)."""
+    model = fixture_config(dtype="float32").create(nnx.Rngs(5))
+    graphdef, state = nnx.split(model)
+    leaves, treedef = jax.tree.flatten(state)
+    keys = jax.random.split(jax.random.key(6), len(leaves))
+    leaves = [0.3 * jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)]
+    return nnx.merge(graphdef, jax.tree.unflatten(treedef, leaves))
 
 
 def observation(config):
@@ -41,8 +48,12 @@ def test_serving_layout_matches_stacked(model):
     stacked = outputs(model, obs)
     serving_model = to_serving_layout(nnx.merge(*nnx.split(model)))
     assert serving_model.PaliGemma.llm.unroll and not model.PaliGemma.llm.unroll
+    assert serving_model.PaliGemma.img.Transformer.unroll
+    assert hasattr(serving_model.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0, "qkv")
     for a, b in zip(stacked, outputs(serving_model, obs)):
-        np.testing.assert_allclose(a, b, rtol=0, atol=2e-5)
+        # f32 summation order only (values up to ~10 at this weight scale); a misplaced
+        # projection column moves them by ~1.
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-4)
 
 
 def test_serving_layout_holds_the_same_weights_rearranged(model):
@@ -56,3 +67,8 @@ def test_serving_layout_holds_the_same_weights_rearranged(model):
     np.testing.assert_array_equal(fused[:, : n * h].reshape(d, n, h), q.transpose(1, 0, 2))
     gating = np.asarray(model.PaliGemma.llm.layers.mlp.gating_einsum[0])  # [2, D, F]
     np.testing.assert_array_equal(np.asarray(layers.mlp.gate_up[0]), np.concatenate([gating[0], gating[1]], 1))
+    attn = model.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0
+    fused = serving.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0.qkv
+    width = attn.key.kernel.shape[1]
+    np.testing.assert_array_equal(np.asarray(fused.w[3]).reshape(width, 3, -1)[:, 1], np.asarray(attn.key.kernel[3]).reshape(width, -1))
+    np.testing.assert_array_equal(np.asarray(fused.b[3]).reshape(3, -1)[2], np.asarray(attn.value.bias[3]).reshape(-1))

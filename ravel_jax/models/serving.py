@@ -9,10 +9,11 @@ array per layer) but
 
 - fuses q and kv into one [L, D, (N + 2K) H] matrix `qkv_proj` and the MLP branches into one
   [L, D, 2F] matrix `gate_up`, each read by one plain GEMM with no transpose in the program;
-- runs the layer stack unrolled (straight-line code, no loop to sync on).
+- fuses SigLIP's query / key / value into one [L, W, 3NH] matrix `qkv` (with its bias);
+- runs both layer stacks unrolled (straight-line code, no loop to sync on).
 
-The layer `__call__` is the same code; `Attention._project` and `FeedForward` read the fused
-matrices when present. One way: parameter paths change, so keep the checkpoint-layout model
+The layer `__call__` is the same code; `Attention._project`, `FeedForward` and SigLIP's
+`MultiHeadDotProductAttention._project` read the fused matrices when present. One way: parameter paths change, so keep the checkpoint-layout model
 for saving.
 """
 
@@ -25,10 +26,12 @@ from flax import nnx
 
 
 class Weight(nnx.Module):
-    """A bare weight `w` (the fused q/k/v projection)."""
+    """A bare weight `w` and optionally a bias `b` (a fused q/k/v projection)."""
 
-    def __init__(self, w):
+    def __init__(self, w, b=None):
         self.w = nnx.Param(w)
+        if b is not None:
+            self.b = nnx.Param(b)
 
 
 def fuse_projections(layers: nnx.Module) -> nnx.Module:
@@ -61,8 +64,25 @@ def fuse_projections(layers: nnx.Module) -> nnx.Module:
     return layers
 
 
+def fuse_siglip_projections(block: nnx.Module) -> nnx.Module:
+    """Rearranges a stacked SigLIP `EncoderBlock` for serving, in place, and returns it.
+
+    query / key / value (kernel [L, W, N, H], bias [L, N, H]) become `qkv` with w [L, W, 3NH]
+    and b [L, 3NH] (columns: q, then k, then v).
+    """
+    attn = block.MultiHeadDotProductAttention_0
+    parts = [attn.query, attn.key, attn.value]
+    depth, width = parts[0].kernel.shape[:2]
+    w = jnp.concatenate([p.kernel[...].reshape(depth, width, -1) for p in parts], axis=2)
+    b = jnp.concatenate([p.bias[...].reshape(depth, -1) for p in parts], axis=1)
+    for name in ("query", "key", "value"):
+        delattr(attn, name)
+    attn.qkv = Weight(w, b)
+    return block
+
+
 def to_serving_layout(model) -> Any:
-    """Puts a Pi0's Gemma in the serving layout, in place, and returns the model.
+    """Puts a Pi0's Gemma and SigLIP tower in the serving layout, in place; returns the model.
 
     The fused matrices are new arrays; the model holds the q / kv / gating weights twice only
     until the caller drops the checkpoint-layout arrays it replaced.
@@ -71,4 +91,8 @@ def to_serving_layout(model) -> Any:
     if not llm.unroll:
         fuse_projections(llm.layers)
         llm.unroll = True
+    tower = model.PaliGemma.img.Transformer
+    if not tower.unroll:
+        fuse_siglip_projections(tower.encoderblock)
+        tower.unroll = True
     return model

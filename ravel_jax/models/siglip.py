@@ -82,9 +82,23 @@ class MultiHeadDotProductAttention(nnx.Module):
         self.head_dim = config.head_dim
         self.dtype = dtype
 
+    def _project(self, x: Array) -> tuple[Array, Array, Array]:
+        """q, k, v [B, P, N, H] of x [B, P, W].
+
+        In the serving layout (`ravel_jax.models.serving`) the three projections are one
+        matrix `qkv.w` [W, 3NH] (columns: q, k, v; heads within each) with bias `qkv.b` [3NH].
+        """
+        if hasattr(self, "qkv"):
+            dtype = compute_dtype(self.dtype)
+            b, p, _ = x.shape
+            y = jnp.dot(x.astype(dtype), self.qkv.w[...].astype(dtype)) + self.qkv.b[...].astype(dtype)
+            q, k, v = jnp.split(y.reshape(b, p, 3, -1, self.head_dim), 3, axis=2)
+            return q[:, :, 0], k[:, :, 0], v[:, :, 0]
+        return self.query(x), self.key(x), self.value(x)
+
     def __call__(self, x: Array) -> Array:
         # q, k, v: [B, P, N, H]
-        q, k, v = self.query(x), self.key(x), self.value(x)
+        q, k, v = self._project(x)
         q = q / jnp.sqrt(self.head_dim).astype(q.dtype)
         # logits, probs: [B, N, P, P]
         logits = jnp.einsum("BQNH,BKNH->BNQK", q, k)
@@ -123,9 +137,14 @@ class Transformer(nnx.Module):
     def __init__(self, config: SiglipConfig, *, rngs, dtype):
         self.encoderblock = EncoderBlock(config, rngs=rngs, dtype=dtype)
         self.encoder_norm = LayerNorm(config.width)
+        # Straight-line blocks instead of a scan (the serving layout, ravel_jax.models.serving).
+        self.unroll = False
 
     def __call__(self, x: Array) -> Array:
-        x, _ = scan_layers(self.encoderblock, lambda block, x, _: (block(x), None), x)
+        def body(block, x, _):
+            return block(x), None
+
+        x, _ = scan_layers(self.encoderblock, body, x, unroll=self.unroll)
         return self.encoder_norm(x)
 
 
