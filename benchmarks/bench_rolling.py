@@ -124,6 +124,7 @@ def main(argv=None) -> None:
     parser.add_argument("--prefill-repeats", type=int, default=50)
     parser.add_argument("--label", default="", help="names this run's variant (flags)")
     parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
+    parser.add_argument("--attention", choices=["xla", "cudnn"], default="xla")
     parser.add_argument("--results", help="Markdown file to append the table to")
     parser.add_argument("--json", help="file to write {row: {median, p95, max}} (ms) to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
@@ -134,7 +135,7 @@ def main(argv=None) -> None:
     model_config = benchmark_model_config(rolling_config.horizon, args.text_tokens, args.small)
     graphdef, params = random_params(model_config, seed=0)
     model = nnx.merge(graphdef, params)
-    policy = RollingPolicy(model, rolling_config, args.layout)
+    policy = RollingPolicy(model, rolling_config, args.layout, args.attention)
     params, merge = policy.params, policy.merge
     obs = random_observation(model_config, 1)
     noise = jax.random.normal(
@@ -226,7 +227,7 @@ def main(argv=None) -> None:
     date = datetime.date.today().isoformat()
     base = statistics.median(rows["sync_full_10"][0]) if "sync_full_10" in rows else None
     header = (
-        f"\n### Rolling inference latency, pi0.5 size, bf16 ({args.layout} layout{', ' + args.label if args.label else ''})\n\n"
+        f"\n### Rolling inference latency, pi0.5 size, bf16 ({args.layout} layout, {args.attention} attention{', ' + args.label if args.label else ''})\n\n"
         f"{card}, {date}, commit {commit}; batch 1, 3 cameras, {args.text_tokens} text tokens, "
         f"K={args.slots}, h={args.actions_per_slot}, jax {jax.__version__}. Ratio: median over "
         f"sync_full_10 (the full-denoising baseline, measured in the same run). Roofline: XLA cost "

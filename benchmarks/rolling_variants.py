@@ -1,11 +1,12 @@
-"""Rolling-inference latency under several layouts and XLA flag sets, side by side in one run.
+"""Rolling-inference latency under several layouts, attentions and XLA flag sets, side by side.
 
 Each variant runs benchmarks/bench_rolling.py in its own process (XLA reads XLA_FLAGS once per
 process), appends its table to --results, and the summary printed last gives each row's median
 and P95 with the ratio to the first variant, the baseline measured in the same run.
 
-A variant is `label=layout` or `label=layout:FLAGS`, FLAGS being XLA_FLAGS verbatim, e.g.
-  base=stacked  serving=serving  while_graph=stacked:--xla_gpu_enable_command_buffer=FUSION,WHILE
+A variant is `label=layout[/attention][:FLAGS]`: layout stacked or serving, attention xla
+(default) or cudnn, FLAGS being XLA_FLAGS verbatim, e.g.
+  base=stacked  serving=serving  cudnn=serving/cudnn  while_graph=stacked:--xla_gpu_enable_command_buffer=FUSION,WHILE
 """
 
 from __future__ import annotations
@@ -21,20 +22,23 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
-def parse_variant(text: str) -> tuple[str, str, str]:
-    """'label=layout[:flags]' -> (label, layout, flags)."""
+def parse_variant(text: str) -> tuple[str, str, str, str]:
+    """'label=layout[/attention][:flags]' -> (label, layout, attention, flags)."""
     label, sep, rest = text.partition("=")
-    layout, _, flags = rest.partition(":")
-    if not sep or not label or layout not in ("stacked", "serving"):
-        raise SystemExit(f"--variant {text!r}: expected label=stacked|serving[:XLA_FLAGS]")
-    return label, layout, flags
+    spec, _, flags = rest.partition(":")
+    layout, _, attention = spec.partition("/")
+    attention = attention or "xla"
+    if not sep or not label or layout not in ("stacked", "serving") or attention not in ("xla", "cudnn"):
+        raise SystemExit(f"--variant {text!r}: expected label=stacked|serving[/xla|cudnn][:XLA_FLAGS]")
+    return label, layout, attention, flags
 
 
-def run_variant(label, layout, flags, rows, extra, results, timeout) -> dict | str:
+def run_variant(label, layout, attention, flags, rows, extra, results, timeout) -> dict | str:
     """The variant's {row: {median, p95, max}}, or the reason it produced none."""
     with tempfile.NamedTemporaryFile(suffix=".json") as out:
         cmd = [sys.executable, str(HERE / "bench_rolling.py"), "--layout", layout,
-               "--label", f"{label}{': ' + flags if flags else ''}", "--json", out.name, *extra]
+               "--attention", attention, "--label", f"{label}{': ' + flags if flags else ''}",
+               "--json", out.name, *extra]
         if rows:
             cmd += ["--rows", rows]
         if results:
@@ -51,7 +55,7 @@ def run_variant(label, layout, flags, rows, extra, results, timeout) -> dict | s
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--variant", action="append", required=True, help="label=layout[:XLA_FLAGS]")
+    parser.add_argument("--variant", action="append", required=True, help="label=layout[/attention][:XLA_FLAGS]")
     parser.add_argument("--rows", default="rolling_step", help="bench_rolling --rows")
     parser.add_argument("--results", help="Markdown file each variant appends its table to")
     parser.add_argument("--timeout", type=int, default=300, help="seconds per variant")
@@ -59,22 +63,27 @@ def main(argv=None) -> None:
 
     variants = [parse_variant(v) for v in args.variant]
     measured = {}
-    for label, layout, flags in variants:
-        measured[label] = run_variant(label, layout, flags, args.rows, extra, args.results, args.timeout)
+    for label, layout, attention, flags in variants:
+        measured[label] = run_variant(
+            label, layout, attention, flags, args.rows, extra, args.results, args.timeout
+        )
         print(f"[{label}] {measured[label] if isinstance(measured[label], str) else 'done'}", flush=True)
 
     base_label = variants[0][0]
     base = measured[base_label] if isinstance(measured[base_label], dict) else {}
-    print(f"\n| variant | layout | row | median ms | P95 ms | ratio to {base_label} |")
-    print("| --- | --- | --- | ---: | ---: | ---: |")
-    for label, layout, flags in variants:
+    print(f"\n| variant | layout | attention | row | median ms | P95 ms | ratio to {base_label} |")
+    print("| --- | --- | --- | --- | ---: | ---: | ---: |")
+    for label, layout, attention, flags in variants:
         result = measured[label]
         if isinstance(result, str):
-            print(f"| {label} | {layout} | - | {result} | | |")
+            print(f"| {label} | {layout} | {attention} | - | {result} | | |")
             continue
         for row, stats in result.items():
             ratio = f"{stats['median'] / base[row]['median']:.3f}" if row in base else ""
-            print(f"| {label} | {layout} | {row} | {stats['median']:.3f} | {stats['p95']:.3f} | {ratio} |")
+            print(
+                f"| {label} | {layout} | {attention} | {row} | {stats['median']:.3f} | "
+                f"{stats['p95']:.3f} | {ratio} |"
+            )
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from ravel_jax.models.serving import to_serving_layout
+from ravel_jax.models.serving import set_attention, to_serving_layout
 from ravel_jax.models.pi0 import Pi0, PrefixContext
 
 Array = jax.Array
@@ -194,16 +194,22 @@ class RollingPolicy:
     None for one without.
     """
 
-    def __init__(self, model: Pi0, config: RollingConfig, layout: str = "stacked"):
+    def __init__(
+        self, model: Pi0, config: RollingConfig, layout: str = "stacked", attention: str = "xla"
+    ):
         """`layout`: "stacked" runs the model's own arrays as a layer scan (openpi's numerics,
         bit for bit); "serving" fuses the projection weights and unrolls the layers
         (`ravel_jax.models.serving`), the faster form on a GPU (H200: rolling step 1.38 against
         2.09 ms, encode_context 16.8 against 18.2 ms, benchmarks/RESULTS.md); it holds a second
-        copy of the attention and MLP weights while the caller keeps `model`."""
+        copy of the attention and MLP weights while the caller keeps `model`.
+        `attention`: "xla" (openpi's numerics) or "cudnn" (fused kernels, NVIDIA GPUs only;
+        `ravel_jax.models.serving.set_attention`). The caller's `model` is left as it is."""
         if layout not in ("serving", "stacked"):
             raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
+        if layout == "serving" or attention != "xla":
+            model = set_attention(nnx.merge(*nnx.split(model)), attention)
         if layout == "serving":
-            model = to_serving_layout(nnx.merge(*nnx.split(model)))
+            model = to_serving_layout(model)
         model_config = model.config
         if config.horizon != model_config.action_horizon:
             raise ValueError(

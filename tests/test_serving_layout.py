@@ -7,7 +7,8 @@ import pytest
 from flax import nnx
 
 from ravel_jax.config import fixture_config
-from ravel_jax.models.serving import to_serving_layout
+from ravel_jax.models.serving import set_attention, to_serving_layout
+from ravel_jax.rolling import RollingConfig, RollingPolicy
 from ravel_jax.models.pi0 import model_params
 from ravel_jax.observation import Observation
 
@@ -72,3 +73,13 @@ def test_serving_layout_holds_the_same_weights_rearranged(model):
     width = attn.key.kernel.shape[1]
     np.testing.assert_array_equal(np.asarray(fused.w[3]).reshape(width, 3, -1)[:, 1], np.asarray(attn.key.kernel[3]).reshape(width, -1))
     np.testing.assert_array_equal(np.asarray(fused.b[3]).reshape(3, -1)[2], np.asarray(attn.value.bias[3]).reshape(-1))
+
+
+def test_attention_choice_is_checked_and_leaves_the_callers_model(model):
+    with pytest.raises(ValueError, match="attention must be one of .*'flash'"):
+        set_attention(nnx.merge(*nnx.split(model)), "flash")
+    policy = RollingPolicy(model, RollingConfig(model.config.action_horizon, 1), "stacked", "cudnn")
+    served = policy.merge(policy.params)
+    assert served.PaliGemma.llm.layers.attn.implementation == "cudnn"
+    assert served.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0.implementation == "cudnn"
+    assert model.PaliGemma.llm.layers.attn.implementation == "xla"

@@ -150,6 +150,9 @@ class Attention(nnx.Module):
         self.num_experts = len(configs)
         self.num_kv_heads = configs[0].num_kv_heads
         self.head_dim = configs[0].head_dim
+        # "xla": openpi's einsum-and-softmax numerics; "cudnn": cuDNN's fused attention kernel
+        # (GPU only; `ravel_jax.models.serving.set_attention`).
+        self.implementation = "xla"
 
     def _project(self, i: int, x: Array) -> tuple[Array, Array, Array]:
         """q [B, T, N, H], k and v [B, T, K, H] of expert i's tokens x [B, T, D].
@@ -203,14 +206,20 @@ class Attention(nnx.Module):
             v = jnp.concatenate([cache.v.astype(v.dtype), v], axis=1)
 
         b, t, n, h = q.shape
-        q = q.reshape(b, t, self.num_kv_heads, n // self.num_kv_heads, h)
-        # logits, probs: [B, K, G, T, S]
-        logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
         if mask.shape != (b, t, k.shape[1]):
             raise ValueError(f"attention mask: expected {(b, t, k.shape[1])}, found {mask.shape}")
-        logits = jnp.where(mask[:, None, None, :, :], logits, MASK_VALUE)
-        probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype)
-        encoded = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, h)
+        if self.implementation == "cudnn":
+            # encoded: [B, T, N, H]; q is already scaled.
+            encoded = jax.nn.dot_product_attention(
+                q, k, v, mask=mask[:, None], scale=1.0, implementation="cudnn"
+            )
+        else:
+            q = q.reshape(b, t, self.num_kv_heads, n // self.num_kv_heads, h)
+            # logits, probs: [B, K, G, T, S]
+            logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
+            logits = jnp.where(mask[:, None, None, :, :], logits, MASK_VALUE)
+            probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype)
+            encoded = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, h)
 
         outs: list[Array | None] = []
         start = 0

@@ -81,6 +81,25 @@ def fuse_siglip_projections(block: nnx.Module) -> nnx.Module:
     return block
 
 
+ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn")
+
+
+def set_attention(model, implementation: str) -> Any:
+    """Sets how every attention of a Pi0 (Gemma's and SigLIP's) is computed, in place; returns
+    the model.
+
+    "xla" is openpi's numerics (einsums, float32 softmax in Gemma, activation-dtype softmax in
+    SigLIP), the only form that reproduces openpi bit for bit; "cudnn" runs cuDNN's fused
+    attention (`jax.nn.dot_product_attention(implementation="cudnn")`, float32 softmax inside
+    the kernel, masks as an additive bias), which needs an NVIDIA GPU and rounds differently.
+    """
+    if implementation not in ATTENTION_IMPLEMENTATIONS:
+        raise ValueError(f"attention must be one of {ATTENTION_IMPLEMENTATIONS}, got {implementation!r}")
+    model.PaliGemma.llm.layers.attn.implementation = implementation
+    model.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0.implementation = implementation
+    return model
+
+
 def to_serving_layout(model) -> Any:
     """Puts a Pi0's Gemma and SigLIP tower in the serving layout, in place; returns the model.
 

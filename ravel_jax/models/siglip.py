@@ -81,6 +81,9 @@ class MultiHeadDotProductAttention(nnx.Module):
         self.out = HeadsOut(*args, rngs=rngs, stack=stack, dtype=dtype)
         self.head_dim = config.head_dim
         self.dtype = dtype
+        # "xla": openpi's einsum-and-softmax numerics; "cudnn": cuDNN's fused attention kernel
+        # (GPU only; `ravel_jax.models.serving.set_attention`).
+        self.implementation = "xla"
 
     def _project(self, x: Array) -> tuple[Array, Array, Array]:
         """q, k, v [B, P, N, H] of x [B, P, W].
@@ -100,10 +103,14 @@ class MultiHeadDotProductAttention(nnx.Module):
         # q, k, v: [B, P, N, H]
         q, k, v = self._project(x)
         q = q / jnp.sqrt(self.head_dim).astype(q.dtype)
-        # logits, probs: [B, N, P, P]
-        logits = jnp.einsum("BQNH,BKNH->BNQK", q, k)
-        probs = jax.nn.softmax(logits, axis=-1)
-        encoded = jnp.einsum("BNQK,BKNH->BQNH", probs, v)
+        if self.implementation == "cudnn":
+            # encoded: [B, P, N, H]; q is already scaled.
+            encoded = jax.nn.dot_product_attention(q, k, v, scale=1.0, implementation="cudnn")
+        else:
+            # logits, probs: [B, N, P, P]
+            logits = jnp.einsum("BQNH,BKNH->BNQK", q, k)
+            probs = jax.nn.softmax(logits, axis=-1)
+            encoded = jnp.einsum("BNQK,BKNH->BQNH", probs, v)
         return self.out(encoded)
 
 
