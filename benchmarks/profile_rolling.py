@@ -69,9 +69,10 @@ def main(argv=None) -> None:
     parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
     parser.add_argument("--function", choices=["rolling_step", "encode_context"], default="rolling_step")
     parser.add_argument("--hlo", help="file to write the compiled function's optimised HLO to")
+    parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     args = parser.parse_args(argv)
 
-    config = benchmark_model_config(horizon=10, text_tokens=200, small=False)
+    config = benchmark_model_config(horizon=10, text_tokens=200, small=args.small)
     graphdef, params = random_params(config, seed=0)
     policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), args.layout)
     obs = random_observation(config, 1)
