@@ -6,9 +6,11 @@ monotonic clock. A simulated camera delivers a new observation (cycling through 
 ones already on the device) at --camera-hz, stamped when it is handed to the loop; the action
 loop runs --ticks ticks at --control-hz (`ravel_jax.runtime.run_fixed_rate`).
 
-Designs (DESIGN.md section 4): "threads" (a context worker thread encodes the newest observation
-in one call while the loop steps) and "interleaved P" (the prefill in P pieces, one piece plus
-one rolling step per tick in one jitted call; a context every P ticks).
+Designs (DESIGN.md section 4): "threads P" (a context worker thread encodes the newest
+observation while the loop steps, in one call for P = 1 or piece by piece, waiting for each, so
+that a rolling step queues behind one piece at most) and "interleaved P" (the prefill in P
+pieces, one piece plus one rolling step per tick in one jitted call; the tick of the last piece
+steps against the context it finishes; a context every P ticks).
 
 Reported per design: observation age P50 / P95 (paper appendix: dispatch time minus the source
 observation's receipt time), achieved control rate, tick duration P50 / P95 / max, tick jitter
@@ -66,6 +68,10 @@ def main(argv=None) -> None:
     parser.add_argument("--control-hz", type=float, default=100.0)
     parser.add_argument("--camera-hz", type=float, default=100.0)
     parser.add_argument("--pieces", type=int, nargs="+", default=[1, 2, 3], help="interleaved splits")
+    parser.add_argument(
+        "--threads-pieces", type=int, nargs="+", default=[1, 3],
+        help="threads designs: the worker's prefill split (1: one call)",
+    )
     parser.add_argument("--text-tokens", type=int, default=200)
     parser.add_argument("--frames", type=int, default=4, help="distinct observations cycled")
     parser.add_argument("--max-offset", type=int, default=1000, help="hold past this many steps")
@@ -79,14 +85,14 @@ def main(argv=None) -> None:
     graphdef, params = random_params(model_config, seed=0)
     model = nnx.merge(graphdef, params)
     frames = [random_observation(model_config, seed) for seed in range(args.frames)]
-    designs = [("threads", 1)] + [("interleaved", p) for p in args.pieces]
+    designs = [("threads", p) for p in args.threads_pieces] + [("interleaved", p) for p in args.pieces]
     rows = []
     for design, pieces in designs:
         kernels = RuntimeKernels(model, rolling_config, pieces, args.layout)
         config = RuntimeConfig(control_hz=args.control_hz, max_offset=args.max_offset, design=design)
         run_design(kernels, config, frames, args.warmup, args.camera_hz)
         summary, skipped, contexts = run_design(kernels, config, frames, args.ticks, args.camera_hz)
-        name = design if design == "threads" else f"interleaved {len(kernels.pieces)}"
+        name = f"{design} {len(kernels.pieces)}"
         rows.append((name, summary, skipped, contexts))
         print(f"{name}: {summary}, skipped {skipped}, contexts {contexts}", flush=True)
 

@@ -20,7 +20,10 @@ def main(argv=None) -> None:
     add_policy_arguments(parser)
     parser.add_argument("--mode", choices=["sync", "rolling"], default="sync")
     parser.add_argument("--design", choices=["threads", "interleaved"], default="threads")
-    parser.add_argument("--pieces", type=int, default=4, help="interleaved: prefill pieces")
+    parser.add_argument(
+        "--pieces", type=int, default=4,
+        help="rolling: prefill pieces (interleaved: one per tick; threads: the worker's units)",
+    )
     parser.add_argument(
         "--layout", choices=["serving", "stacked"], default="serving",
         help="rolling: weight layout (serving: fused and unrolled, faster on a GPU; stacked: "

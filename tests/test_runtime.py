@@ -188,6 +188,27 @@ def test_offsets_count_from_each_context_observation(kernels, monkeypatch):
     assert not any(r.held for r in records)
 
 
+def test_threads_worker_encodes_in_the_kernels_pieces(kernels, monkeypatch):
+    """With kernels of 2 pieces the worker runs piece 0 then piece 1 (waiting for each), and
+    publishes what the whole prefill gives."""
+    config = kernels.model_config
+    calls = []
+    piece_only = kernels.piece_only
+    monkeypatch.setattr(kernels, "piece_only", lambda i: calls.append(i) or piece_only(i))
+    loop = ActionLoop(kernels, RuntimeConfig(control_hz=HZ, max_offset=50), clock=ManualClock())
+    frames = [observation(config, seed) for seed in (20, 21)]
+    try:
+        loop.observe(frames[0])
+        loop.start()
+        loop.observe(frames[1])
+        published = loop.contexts.wait_newer(0, WAIT_S)
+    finally:
+        loop.close()
+    assert calls == [0, 1, 0, 1] and published.obs_seq == 1
+    reference = kernels.encode(kernels.params, frames[1])
+    np.testing.assert_allclose(published.context.kv_cache.k, reference.kv_cache.k, atol=1e-5, rtol=0)
+
+
 def test_past_max_offset_the_loop_holds_and_says_why(kernels, caplog):
     config = kernels.model_config
     encoder = GatedEncoder(kernels)

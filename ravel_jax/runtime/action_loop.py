@@ -10,7 +10,9 @@ Each tick (paper section 3.2):
 
 Designs (DESIGN.md section 4), `RuntimeConfig.design`:
   "threads": a `ContextWorker` thread encodes the newest observation whenever one newer than
-    its last is there, and publishes the context; ticks never wait for it.
+    its last is there, and publishes the context; ticks never wait for it. With kernels of N > 1
+    pieces the worker dispatches the prefill piece by piece and waits for each, so on a single
+    device stream a rolling step queues behind at most one piece instead of the whole prefill.
   "interleaved": no thread; each tick runs one piece of the prefill of the newest observation
     next to its rolling update, in one jitted call (`RuntimeKernels.piece_tick`), so a context
     is published every `pieces` ticks while observations keep coming. The tick that runs the
@@ -129,7 +131,7 @@ class ActionLoop:
         self.contexts = ContextBoard()
         self.timing = TimingLog()
         self._rng = jax.random.key(seed)
-        self._encode = encode or (lambda obs: kernels.encode(kernels.params, obs))
+        self._encode = encode or self._default_encoder()
         self._worker = (
             ContextWorker(self._encode, self.observations, self.contexts, self.clock, name=name)
             if config.design == "threads"
@@ -141,6 +143,19 @@ class ActionLoop:
         self._last: Dispatch | None = None
         self._held_since: int | None = None
         self._ticks = 0
+
+    def _default_encoder(self) -> Callable[[Observation], Any]:
+        kernels = self.kernels
+        if len(kernels.pieces) == 1:
+            return lambda obs: kernels.encode(kernels.params, obs)
+
+        def encode_in_pieces(obs):
+            carry = None
+            for i in range(len(kernels.pieces)):
+                carry = jax.block_until_ready(kernels.piece_only(i)(kernels.params, carry, obs))
+            return carry
+
+        return encode_in_pieces
 
     # -- inputs ---------------------------------------------------------------------------------
 

@@ -117,8 +117,8 @@ def policy_server(
     """The server of `policy` in `mode` ("sync" or "rolling"), compiled before it listens.
 
     Rolling mode: K = action_horizon / actions_per_slot slots of h = actions_per_slot actions;
-    `pieces` is the interleaved design's prefill split (ignored by the threads design, which
-    encodes in one call); `layout` the rolling kernels' weight layout ("stacked": openpi's arrays
+    `pieces` is the prefill split (interleaved design: one piece per tick; threads design: the
+    worker dispatches piece by piece, so a rolling step waits behind one piece at most); `layout` the rolling kernels' weight layout ("stacked": openpi's arrays
     and numerics; "serving": fused and unrolled, faster on a GPU, see `RollingPolicy`). The
     metadata frame names the mode and its settings.
     """
@@ -157,7 +157,7 @@ def policy_server(
             control_hz=runtime_config.control_hz,
             delta0=runtime_config.delta0,
             max_offset=runtime_config.max_offset,
-            pieces=len(kernels.pieces) if runtime_config.design == "interleaved" else 1,
+            pieces=len(kernels.pieces),
         )
         make_session = lambda: RollingSession(policy, kernels, runtime_config, clock)  # noqa: E731
     else:
