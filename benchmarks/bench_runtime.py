@@ -76,6 +76,7 @@ def main(argv=None) -> None:
     parser.add_argument("--frames", type=int, default=4, help="distinct observations cycled")
     parser.add_argument("--max-offset", type=int, default=1000, help="hold past this many steps")
     parser.add_argument("--layout", choices=["serving", "stacked"], default="serving")
+    parser.add_argument("--attention", choices=["xla", "cudnn"], default="xla")
     parser.add_argument("--results", help="Markdown file to append the table to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     args = parser.parse_args(argv)
@@ -88,7 +89,7 @@ def main(argv=None) -> None:
     designs = [("threads", p) for p in args.threads_pieces] + [("interleaved", p) for p in args.pieces]
     rows = []
     for design, pieces in designs:
-        kernels = RuntimeKernels(model, rolling_config, pieces, args.layout)
+        kernels = RuntimeKernels(model, rolling_config, pieces, args.layout, args.attention)
         config = RuntimeConfig(control_hz=args.control_hz, max_offset=args.max_offset, design=design)
         run_design(kernels, config, frames, args.warmup, args.camera_hz)
         summary, skipped, contexts = run_design(kernels, config, frames, args.ticks, args.camera_hz)
@@ -101,7 +102,8 @@ def main(argv=None) -> None:
     date = datetime.date.today().isoformat()
     size = "fixture size (smoke run)" if args.small else "pi0.5 size, bf16"
     header = (
-        f"\n### Async runtime, threads vs interleaved, {size}, {args.layout} layout\n\n"
+        f"\n### Async runtime, threads vs interleaved, {size}, {args.layout} layout, "
+        f"{args.attention} attention\n\n"
         f"{card}, {date}, commit {commit}; {args.ticks} ticks at {args.control_hz:g} Hz, camera "
         f"{args.camera_hz:g} Hz, batch 1, 3 cameras, {model_config.max_token_len} text tokens, "
         f"K={rolling_config.num_slots}, h={rolling_config.actions_per_slot}, jax {jax.__version__}. "

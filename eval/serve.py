@@ -29,6 +29,10 @@ def main(argv=None) -> None:
         help="rolling: weight layout (serving: fused and unrolled, faster on a GPU; stacked: "
         "openpi's arrays, its numerics bit for bit)",
     )
+    parser.add_argument(
+        "--attention", choices=["xla", "cudnn"], default="xla",
+        help="rolling: attention kernels (xla: openpi's numerics; cudnn: fused, NVIDIA GPUs only)",
+    )
     parser.add_argument("--actions-per-slot", type=int, default=1, help="rolling: h")
     parser.add_argument("--control-hz", type=float, default=30.0, help="rolling: rate p counts in")
     parser.add_argument("--delta0", type=float, default=0.0, help="rolling: temporal-offset bias")
@@ -59,6 +63,7 @@ def main(argv=None) -> None:
         actions_per_slot=args.actions_per_slot,
         pieces=args.pieces,
         layout=args.layout,
+        attention=args.attention,
         host=args.host,
         port=args.port,
         max_request_bytes=int(args.max_request_mb * 1024 * 1024),

@@ -113,7 +113,7 @@ def test_sync_mode_returns_chunks(openpi_client, policy, sync_server):
 def test_rolling_mode_returns_one_slot_per_step(openpi_client, policy, rolling_server):
     client = openpi_client.WebsocketClientPolicy("127.0.0.1", rolling_server.port)
     metadata = client.get_server_metadata()
-    assert metadata["mode"] == "rolling" and metadata["design"] == "threads"
+    assert metadata["mode"] == "rolling" and metadata["design"] == "threads" and metadata["attention"] == "xla"
     assert metadata["actions_per_reply"] == 1 and metadata["num_slots"] == 10
     assert metadata["layout"] == "serving"
     replies = [client.infer(raw_observation(policy, seed)) for seed in range(4)]

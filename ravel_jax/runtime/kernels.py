@@ -38,12 +38,18 @@ from ravel_jax.runtime.interleaved import finish, plan_pieces, run_piece, start_
 
 class RuntimeKernels:
     """Compiled entry points for `model` with `rolling_config`, the prefill in `pieces` pieces,
-    the weights in `layout` ("stacked" or "serving", as `RollingPolicy` takes it)."""
+    the weights in `layout` ("stacked" or "serving") and attention computed by `attention`
+    ("xla" or "cudnn"), as `RollingPolicy` takes them."""
 
     def __init__(
-        self, model: Pi0, rolling_config: RollingConfig, pieces: int = 1, layout: str = "stacked"
+        self,
+        model: Pi0,
+        rolling_config: RollingConfig,
+        pieces: int = 1,
+        layout: str = "stacked",
+        attention: str = "xla",
     ):
-        self.policy = RollingPolicy(model, rolling_config, layout)
+        self.policy = RollingPolicy(model, rolling_config, layout, attention)
         self.params = self.policy.params
         self.model_config = model.config
         self.rolling_config = rolling_config

@@ -109,6 +109,7 @@ def policy_server(
     actions_per_slot: int = 1,
     pieces: int = 4,
     layout: str = "stacked",
+    attention: str = "xla",
     host: str = "127.0.0.1",
     port: int = 0,
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES,
@@ -118,9 +119,11 @@ def policy_server(
 
     Rolling mode: K = action_horizon / actions_per_slot slots of h = actions_per_slot actions;
     `pieces` is the prefill split (interleaved design: one piece per tick; threads design: the
-    worker dispatches piece by piece, so a rolling step waits behind one piece at most); `layout` the rolling kernels' weight layout ("stacked": openpi's arrays
-    and numerics; "serving": fused and unrolled, faster on a GPU, see `RollingPolicy`). The
-    metadata frame names the mode and its settings.
+    worker dispatches piece by piece, so a rolling step waits behind one piece at most);
+    `layout` the rolling kernels' weight layout ("stacked": openpi's arrays and numerics;
+    "serving": fused and unrolled, faster on a GPU) and `attention` their attention ("xla":
+    openpi's numerics; "cudnn": fused kernels, GPU only), see `RollingPolicy`. The metadata
+    frame names the mode and its settings.
     """
     config = policy.model.config
     metadata = {
@@ -145,7 +148,7 @@ def policy_server(
                 f"{config.action_horizon}"
             )
         rolling_config = RollingConfig(config.action_horizon // actions_per_slot, actions_per_slot)
-        kernels = RuntimeKernels(policy.model, rolling_config, pieces, layout)
+        kernels = RuntimeKernels(policy.model, rolling_config, pieces, layout, attention)
         clock = MonotonicClock()
         if warmup:
             compile_loop(kernels, runtime_config)
@@ -153,6 +156,7 @@ def policy_server(
             actions_per_reply=actions_per_slot,
             num_slots=rolling_config.num_slots,
             layout=layout,
+            attention=attention,
             design=runtime_config.design,
             control_hz=runtime_config.control_hz,
             delta0=runtime_config.delta0,
