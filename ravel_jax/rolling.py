@@ -20,7 +20,10 @@ update. Before each update they are re-expressed against the newest state s: the
 of a slot at time t is (1 - t) of x, so x <- x - (1 - t) * mask * (s - ref_state). This is the
 paper's "absolute targets in the clean buffer, noise in model coordinates": the implied absolute
 clean target is unchanged by a state change, the noise is untouched, and when the state does
-not move the shift is exactly zero. Absolute-action models use an all-False mask.
+not move the shift is exactly zero. The released slot (t = 0) is the relative action against
+the newest state s; it leaves as the absolute target x + mask * s, so every action the buffer
+(and the full-denoising baseline) returns is an absolute, normalised action whatever the model
+predicts. Absolute-action models (relative_dims None) skip both conversions.
 
 `rolling_step`, `encode_context`, `synchronous_chunk` and `full_denoise_chunk` are pure
 functions of (params, ...) made by `RollingPolicy`; all shapes are fixed, so each is traced once.
@@ -47,8 +50,9 @@ class RollingConfig:
     """Static settings of a rolling buffer.
 
     num_slots: K. actions_per_slot: h (H = K * h must equal the model's action_horizon).
-    relative_dims: per action dim, True where actions are relative to the state (appendix A);
-      None for a model of absolute actions.
+    relative_dims: per action dim, True where the model predicts actions relative to the
+      (normalised) state (appendix A, `TrainConfig.relative_dims`); None for a model of absolute
+      actions. Released actions are absolute either way.
     """
 
     num_slots: int = 10
@@ -148,6 +152,7 @@ def rolling_update(
 
     robot_state: [B, A] the newest normalised state (pi0's state token; relative dims).
     delta: [B] temporal offset (`temporal_offset`), or None for a model without offset encoder.
+    The released actions are absolute and normalised (relative dims: plus robot_state).
     """
     batch, k, h, a = state.x.shape
     # Strong float32, so a weakly typed input (jnp.full(..., 0.5)) cannot change the state's
@@ -173,7 +178,17 @@ def rolling_update(
         ),
         rng=rng,
     )
-    return x[:, 0], new_state
+    return to_absolute(config, x[:, 0], robot_state), new_state
+
+
+def to_absolute(config: RollingConfig, actions: Array, state: Array) -> Array:
+    """actions [B, ..., A] in the model's coordinates -> absolute: + state [B, A] on the
+    relative dims (unchanged, bit for bit, for a model of absolute actions)."""
+    if config.relative_dims is None:
+        return actions
+    mask = relative_mask(config, actions.shape[-1])
+    shift = (mask * state).reshape(state.shape[0], *([1] * (actions.ndim - 2)), -1)
+    return actions + shift
 
 
 class RollingPolicy:
@@ -254,7 +269,8 @@ class RollingPolicy:
 
         def full_denoise_chunk(params, obs, noise):
             """The baseline with the same budget: one prefill, K full-chunk Euler steps."""
-            return merge(params).sample_actions(None, obs, num_steps=config.num_slots, noise=noise)
+            actions = merge(params).sample_actions(None, obs, num_steps=config.num_slots, noise=noise)
+            return to_absolute(config, actions, jax.lax.convert_element_type(obs.state, jnp.float32))
 
         self.encode_context = jax.jit(encode_context)
         self.rolling_step = jax.jit(rolling_step, donate_argnums=1)

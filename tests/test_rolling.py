@@ -87,12 +87,15 @@ def test_buffer_equals_explicit_per_slot_euler_integration():
         np.testing.assert_allclose(actions, x, rtol=0, atol=2e-6)
 
 
-def test_relative_mode_with_still_state_equals_absolute_mode_bitwise():
+def test_relative_mode_with_still_state_releases_the_absolute_targets():
+    """A still state: the buffer runs exactly as in absolute mode (no rebase shift), and each
+    released relative action leaves as the absolute target, plus the state on relative dims."""
     still = lambda step: jnp.full((1, A), 0.37)
     absolute = run_buffer(RollingConfig(num_slots=3), 7, still)[0]
     relative = run_buffer(RollingConfig(num_slots=3, relative_dims=(True, True, False)), 7, still)[0]
+    shift = np.array([0.37, 0.37, 0.0, 0.0], np.float32)
     for a, b in zip(absolute, relative):
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(b, a + shift)
 
 
 def test_rebase_keeps_absolute_clean_target_and_noise():
@@ -139,7 +142,8 @@ def random_observation(config, seed):
         for (k, v), r in zip(obs.images.items(), keys)
     }
     tokens = jax.random.randint(keys[-1], obs.tokenized_prompt.shape, 0, config.vocab_size)
-    return Observation(images, obs.image_masks, obs.state, tokens, obs.tokenized_prompt_mask)
+    state = jax.random.uniform(jax.random.fold_in(keys[-1], 1), obs.state.shape, minval=-1, maxval=1)
+    return Observation(images, obs.image_masks, state, tokens, obs.tokenized_prompt_mask)
 
 
 def test_offset_encoder_at_init_changes_nothing_bitwise(models):
@@ -201,6 +205,16 @@ def test_full_denoise_baseline_is_k_euler_steps(models):
     expected = nnx.jit(lambda m: m.sample_actions(None, obs, num_steps=10, noise=noise))(base)
     np.testing.assert_allclose(
         np.asarray(policy.full_denoise_chunk(policy.params, obs, noise)), np.asarray(expected), rtol=0, atol=1e-6
+    )
+    # A model of relative actions: the same chunk, returned as absolute targets.
+    relative = RollingPolicy(base, RollingConfig(num_slots=10, relative_dims=(True, False, True)))
+    mask = np.zeros(base.config.action_dim)
+    mask[[0, 2]] = 1.0
+    shift = np.asarray(obs.state) * mask
+    assert np.abs(shift).max() > 0.1
+    np.testing.assert_allclose(
+        np.asarray(relative.full_denoise_chunk(relative.params, obs, noise)),
+        np.asarray(expected) + shift[:, None, :], rtol=0, atol=1e-6,
     )
 
 
