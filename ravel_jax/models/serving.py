@@ -13,8 +13,8 @@ array per layer) but
 - runs both layer stacks unrolled (straight-line code, no loop to sync on).
 
 The layer `__call__` is the same code; `Attention._project`, `FeedForward` and SigLIP's
-`MultiHeadDotProductAttention._project` read the fused matrices when present. One way: parameter paths change, so keep the checkpoint-layout model
-for saving.
+`MultiHeadDotProductAttention._project` read the fused matrices when present. One way: parameter
+paths change, so keep the checkpoint-layout model for saving.
 """
 
 from __future__ import annotations
@@ -94,9 +94,12 @@ def set_attention(model, implementation: str) -> Any:
     the kernel, masks as an additive bias), which needs an NVIDIA GPU and rounds differently.
     """
     if implementation not in ATTENTION_IMPLEMENTATIONS:
-        raise ValueError(f"attention must be one of {ATTENTION_IMPLEMENTATIONS}, got {implementation!r}")
+        raise ValueError(
+            f"attention must be one of {ATTENTION_IMPLEMENTATIONS}, got {implementation!r}"
+        )
     model.PaliGemma.llm.layers.attn.implementation = implementation
-    model.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0.implementation = implementation
+    siglip_attention = model.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0
+    siglip_attention.implementation = implementation
     return model
 
 

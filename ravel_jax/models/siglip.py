@@ -94,7 +94,8 @@ class MultiHeadDotProductAttention(nnx.Module):
         if hasattr(self, "qkv"):
             dtype = compute_dtype(self.dtype)
             b, p, _ = x.shape
-            y = jnp.dot(x.astype(dtype), self.qkv.w[...].astype(dtype)) + self.qkv.b[...].astype(dtype)
+            w, bias = self.qkv.w[...].astype(dtype), self.qkv.b[...].astype(dtype)
+            y = jnp.dot(x.astype(dtype), w) + bias
             q, k, v = jnp.split(y.reshape(b, p, 3, -1, self.head_dim), 3, axis=2)
             return q[:, :, 0], k[:, :, 0], v[:, :, 0]
         return self.query(x), self.key(x), self.value(x)
