@@ -203,9 +203,10 @@ class ActionLoop:
         # The tick that finishes an interleaved prefill steps against the context it finishes.
         finishing = job is not None and job.piece == len(self.kernels.pieces) - 1
         source_time = job.source.timestamp if finishing else published.obs_time
+        source_seq = job.source.seq if finishing else published.obs_seq
         p = self.offset_steps(started, source_time)
         if self._last is not None and p > self.config.max_offset:
-            reason = self._hold_reason(p, published)
+            reason = self._hold_reason(p, source_seq)
             if job is not None:
                 self._advance_only(job)
             record = self._record(started, self._last.record.source_obs_time, p, True, scheduled_at, deadline)
@@ -214,8 +215,7 @@ class ActionLoop:
             log.info(
                 "action loop: stepping again at tick %d after holding %d ticks (context of "
                 "observation %d, p = %d)",
-                self._ticks, self._ticks - self._held_since,
-                job.source.seq if finishing else published.obs_seq, p,
+                self._ticks, self._ticks - self._held_since, source_seq, p,
             )
             self._held_since = None
         delta = self._delta(p, newest.obs.batch_size)
@@ -269,9 +269,9 @@ class ActionLoop:
             job.carry = out
             job.piece += 1
 
-    def _hold_reason(self, p: int, published: PublishedContext) -> str:
+    def _hold_reason(self, p: int, obs_seq: int) -> str:
         reason = (
-            f"context of observation {published.obs_seq} is {p} control steps old "
+            f"context of observation {obs_seq} is {p} control steps old "
             f"(max_offset {self.config.max_offset})"
         )
         if self._worker is not None:
