@@ -96,8 +96,8 @@ class MultiHeadDotProductAttention(nnx.Module):
             b, p, _ = x.shape
             w, bias = self.qkv.w[...].astype(dtype), self.qkv.b[...].astype(dtype)
             y = jnp.dot(x.astype(dtype), w) + bias
-            q, k, v = jnp.split(y.reshape(b, p, 3, -1, self.head_dim), 3, axis=2)
-            return q[:, :, 0], k[:, :, 0], v[:, :, 0]
+            y = y.reshape(b, p, 3, -1, self.head_dim)
+            return y[:, :, 0], y[:, :, 1], y[:, :, 2]
         return self.query(x), self.key(x), self.value(x)
 
     def __call__(self, x: Array) -> Array:

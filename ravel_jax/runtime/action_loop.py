@@ -231,11 +231,11 @@ class ActionLoop:
             )
             self._finish_piece(job, context)
         else:
-            actions, self._state, job.carry = self.kernels.piece_tick(job.piece)(
+            actions, self._state, carry = self.kernels.piece_tick(job.piece)(
                 params, job.carry, job.source.obs, self._state, published.context, delta,
                 newest.obs.state, newest.fop_obs,
             )
-            job.piece += 1
+            self._finish_piece(job, carry)
         actions = np.asarray(actions)
         record = self._record(started, source_time, p, False, scheduled_at, deadline)
         self._last = Dispatch(actions, record)

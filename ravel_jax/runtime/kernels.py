@@ -63,24 +63,25 @@ class RuntimeKernels:
             carry = run_piece(model, self.pieces[i], start_carry(model, obs) if i == 0 else carry, obs)
             return finish(carry) if i == last else carry
 
+        def run_tick(i, params, carry, obs, state, context, delta, robot_state, fop_obs):
+            """Piece i, then one rolling update against `context` (the last piece: against
+            the context it finishes)."""
+            model = merge(params)
+            out = advance(model, i, carry, obs)
+            actions, state = rolling_update(
+                model, rolling_config, state, out if i == last else context, robot_state, delta,
+                fop_obs,
+            )
+            return actions, state, out
+
         def make_tick(i):
             def tick(params, carry, obs, state, context, delta, robot_state, fop_obs=None):
-                model = merge(params)
-                carry = advance(model, i, carry, obs)
-                actions, state = rolling_update(
-                    model, rolling_config, state, context, robot_state, delta, fop_obs
-                )
-                return actions, state, carry
+                return run_tick(i, params, carry, obs, state, context, delta, robot_state, fop_obs)
 
             return jax.jit(tick, donate_argnums=(1, 3))
 
         def finishing_tick(params, carry, obs, state, delta, robot_state, fop_obs=None):
-            model = merge(params)
-            context = advance(model, last, carry, obs)
-            actions, state = rolling_update(
-                model, rolling_config, state, context, robot_state, delta, fop_obs
-            )
-            return actions, state, context
+            return run_tick(last, params, carry, obs, state, None, delta, robot_state, fop_obs)
 
         def make_only(i):
             def only(params, carry, obs):
