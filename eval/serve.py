@@ -33,7 +33,10 @@ def main(argv=None) -> None:
         "--attention", choices=["xla", "cudnn"], default="xla",
         help="rolling: attention kernels (xla: openpi's numerics; cudnn: fused, NVIDIA GPUs only)",
     )
-    parser.add_argument("--actions-per-slot", type=int, default=1, help="rolling: h")
+    parser.add_argument(
+        "--actions-per-slot", type=int,
+        help="rolling: h (default: the checkpoint's ravel.json, else 1)",
+    )
     parser.add_argument("--control-hz", type=float, default=30.0, help="rolling: rate p counts in")
     parser.add_argument("--delta0", type=float, default=0.0, help="rolling: temporal-offset bias")
     parser.add_argument(

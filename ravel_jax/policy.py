@@ -27,7 +27,9 @@ from flax import nnx
 
 from ravel_jax.checkpoints.openpi import read_checkpoint
 from ravel_jax.errors import CheckpointError, ObservationError
+from ravel_jax.checkpoints.training_record import TrainingRecord, read_training_record
 from ravel_jax.models.pi0 import Pi0, model_from_params
+from ravel_jax.rolling import relative_mask, to_absolute
 from ravel_jax.transforms import PolicyTransforms
 
 BUNDLED_CHECKPOINT = "pi05_fixture"
@@ -44,23 +46,35 @@ def bundled_checkpoint() -> pathlib.Path:
 
 @dataclasses.dataclass
 class Policy:
-    """A loaded model with its transforms; `infer` takes one raw observation dict or a list."""
+    """A loaded model with its transforms; `infer` takes one raw observation dict or a list.
+
+    relative_dims: per action dim, True where the model predicts actions relative to the
+    normalised state (paper appendix A); `infer` adds the state back, so its actions are
+    absolute either way. actions_per_slot: h of the rolling objective the model was trained
+    with, where known (`ravel.json`); None for an openpi checkpoint.
+    """
 
     model: Pi0
     transforms: PolicyTransforms
     num_steps: int = 10
     seed: int = 0
     metadata: dict = dataclasses.field(default_factory=dict)
+    relative_dims: tuple[bool, ...] | None = None
+    actions_per_slot: int | None = None
 
     def __post_init__(self):
         graphdef, self._params = nnx.split(self.model)
         config = self.model.config
         num_steps = self.num_steps
+        relative_dims = self.relative_dims
+        relative_mask(relative_dims, config.action_dim)
 
         @jax.jit
         def sample(params, obs, rng, noise):
             model = nnx.merge(graphdef, params)
-            return model.sample_actions(rng, obs, num_steps=num_steps, noise=noise)
+            actions = model.sample_actions(rng, obs, num_steps=num_steps, noise=noise)
+            state = jax.lax.convert_element_type(obs.state, jnp.float32)
+            return to_absolute(relative_dims, actions, state)
 
         self._sample = sample
         self._rng = jax.random.key(self.seed)
@@ -118,6 +132,11 @@ def load_policy(
       action_horizon, max_token_len: not stored in the weights; openpi's defaults otherwise
         (50; 200 for pi0.5, 48 for pi0). pi05_libero: 10 and 200; pi05_droid: 15 and 200.
       discrete_state_input: state in the prompt (default: True for pi0.5; False for pi05_libero).
+
+    A checkpoint exported by RAVEL's training carries these three in `ravel.json`, with its
+    relative-action dims and slot size (`ravel_jax.checkpoints.training_record`); they are then
+    the defaults, and an argument that contradicts them is an error, since the model would be
+    served unlike it was trained.
     """
     if checkpoint_dir is None:
         checkpoint_dir = bundled_checkpoint()
@@ -126,6 +145,15 @@ def load_policy(
         max_token_len = max_token_len or 48
     if tokenizer is None:
         raise ValueError("tokenizer: give the path of the checkpoint's SentencePiece model")
+    record = read_training_record(checkpoint_dir)
+    if record is not None:
+        action_horizon, max_token_len, discrete_state_input = _reconcile(
+            checkpoint_dir,
+            record,
+            action_horizon=action_horizon,
+            max_token_len=max_token_len,
+            discrete_state_input=discrete_state_input,
+        )
     overrides = {}
     if action_horizon is not None:
         overrides["action_horizon"] = action_horizon
@@ -152,6 +180,30 @@ def load_policy(
         robot_action_dim=robot_action_dim,
     )
     model = model_from_params(config, params)
+    if record is not None and len(record.relative_dims or ()) > config.action_dim:
+        raise CheckpointError(
+            f"{checkpoint_dir}/ravel.json: relative_dims has {len(record.relative_dims)} entries "
+            f"but the model's action_dim is {config.action_dim}"
+        )
     return Policy(
-        model, transforms, num_steps=num_steps, seed=seed, metadata={"asset_id": asset_id}
+        model,
+        transforms,
+        num_steps=num_steps,
+        seed=seed,
+        metadata={"asset_id": asset_id},
+        relative_dims=None if record is None else record.relative_dims,
+        actions_per_slot=None if record is None else record.actions_per_slot,
     )
+
+
+def _reconcile(checkpoint_dir, record: TrainingRecord, **given) -> tuple:
+    """The record's (action_horizon, max_token_len, discrete_state_input), where `given`
+    (None: not given) agrees with it."""
+    for key, value in given.items():
+        recorded = getattr(record, key)
+        if value is not None and value != recorded:
+            raise CheckpointError(
+                f"{key}={value!r} contradicts {checkpoint_dir}/ravel.json, which records "
+                f"{recorded!r}: the model was trained with that; leave {key} out"
+            )
+    return record.action_horizon, record.max_token_len, record.discrete_state_input

@@ -125,9 +125,9 @@ def init_rolling_state(
     )
 
 
-def relative_mask(config: RollingConfig, action_dim: int) -> Array:
+def relative_mask(relative_dims: tuple[bool, ...] | None, action_dim: int) -> Array:
     """[A] float32, 1 on relative dims (padded with 0 up to action_dim)."""
-    dims = config.relative_dims or ()
+    dims = relative_dims or ()
     if len(dims) > action_dim:
         raise ValueError(f"relative_dims has {len(dims)} entries but action_dim is {action_dim}")
     return jnp.asarray(list(dims) + [False] * (action_dim - len(dims)), jnp.float32)
@@ -160,7 +160,7 @@ def rolling_update(
     robot_state = jax.lax.convert_element_type(robot_state, jnp.float32)
     if delta is not None:
         delta = jax.lax.convert_element_type(delta, jnp.float32)
-    mask = relative_mask(config, a)
+    mask = relative_mask(config.relative_dims, a)
     x = rebase(state.x, state.time, mask, state.ref_state, robot_state)
     token_time = jnp.repeat(state.time, h, axis=1)
     kwargs = {} if fop_obs is None else {"fop_obs": fop_obs}
@@ -178,15 +178,15 @@ def rolling_update(
         ),
         rng=rng,
     )
-    return to_absolute(config, x[:, 0], robot_state), new_state
+    return to_absolute(config.relative_dims, x[:, 0], robot_state), new_state
 
 
-def to_absolute(config: RollingConfig, actions: Array, state: Array) -> Array:
+def to_absolute(relative_dims: tuple[bool, ...] | None, actions: Array, state: Array) -> Array:
     """actions [B, ..., A] in the model's coordinates -> absolute: + state [B, A] on the
-    relative dims (unchanged, bit for bit, for a model of absolute actions)."""
-    if config.relative_dims is None:
+    relative dims (unchanged, bit for bit, for a model of absolute actions: None)."""
+    if relative_dims is None:
         return actions
-    mask = relative_mask(config, actions.shape[-1])
+    mask = relative_mask(relative_dims, actions.shape[-1])
     shift = (mask * state).reshape(state.shape[0], *([1] * (actions.ndim - 2)), -1)
     return actions + shift
 
@@ -270,7 +270,8 @@ class RollingPolicy:
         def full_denoise_chunk(params, obs, noise):
             """The baseline with the same budget: one prefill, K full-chunk Euler steps."""
             actions = merge(params).sample_actions(None, obs, num_steps=config.num_slots, noise=noise)
-            return to_absolute(config, actions, jax.lax.convert_element_type(obs.state, jnp.float32))
+            state = jax.lax.convert_element_type(obs.state, jnp.float32)
+            return to_absolute(config.relative_dims, actions, state)
 
         self.encode_context = jax.jit(encode_context)
         self.rolling_step = jax.jit(rolling_step, donate_argnums=1)

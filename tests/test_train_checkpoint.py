@@ -1,6 +1,6 @@
 """Train-state checkpoints (ravel_jax/training/checkpoint.py, loop.py): a run killed with SIGKILL
 and resumed ends with exactly the parameters of an uninterrupted run; the export is an openpi
-checkpoint of the final weights."""
+checkpoint of the final weights with its training record."""
 
 import os
 import signal
@@ -91,3 +91,9 @@ def test_sigkilled_run_resumes_to_the_uninterrupted_parameters(tmp_path):
     kernel = np.asarray(exported["action_out_proj"]["kernel"], np.float32)
     np.testing.assert_array_equal(kernel, a["action_out_proj/kernel"])
     assert np.abs(a["offset_mlp_out/kernel"]).max() > 0  # the zero-initialised layer trained
+
+    from ravel_jax.checkpoints.training_record import TrainingRecord, read_training_record
+
+    # What serving needs and the weights cannot say: H = 10, the fixture's 48 tokens, no state
+    # in the prompt, slots of h = 2 (ObjectiveConfig(5, 2)), absolute actions.
+    assert read_training_record(tmp_path / "straight" / "export") == TrainingRecord(10, 48, False, 2, None)

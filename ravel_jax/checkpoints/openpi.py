@@ -55,6 +55,7 @@ from tqdm import tqdm
 from ravel_jax.config import GemmaConfig, Pi0Config, SiglipConfig
 from ravel_jax.errors import CheckpointError, CheckpointMismatchError, NormStatsError
 from ravel_jax.models.pi0 import param_shapes
+from ravel_jax.checkpoints.training_record import TrainingRecord, write_training_record
 from ravel_jax.normalize import NORM_STATS_FILENAME, load_norm_stats, save_norm_stats
 
 PARAMS_KEY = "params"
@@ -652,8 +653,10 @@ def write_checkpoint(
     assets: Mapping[str, Any],
     overwrite: bool = False,
     progress: bool = False,
+    training_record: TrainingRecord | None = None,
 ) -> pathlib.Path:
-    """Writes `<ckpt_dir>/params` and `<ckpt_dir>/assets/<asset_id>/norm_stats.json`.
+    """Writes `<ckpt_dir>/params`, `<ckpt_dir>/assets/<asset_id>/norm_stats.json` and, given a
+    `training_record`, `<ckpt_dir>/ravel.json` (`ravel_jax.checkpoints.training_record`).
 
     `assets`: {asset_id: norm stats}, each value the path of an existing norm_stats.json (copied
     byte for byte) or a {key: NormStats} mapping such as `read_checkpoint` returns (written by
@@ -679,6 +682,8 @@ def write_checkpoint(
                 shutil.copyfile(stats, target)
             else:
                 save_norm_stats(target, stats)
+        if training_record is not None:
+            write_training_record(staged, training_record)
 
     return _staged_write(ckpt_dir, overwrite, fill)
 

@@ -106,7 +106,7 @@ def policy_server(
     mode: str,
     *,
     runtime_config: RuntimeConfig | None = None,
-    actions_per_slot: int = 1,
+    actions_per_slot: int | None = None,
     pieces: int = 4,
     layout: str = "stacked",
     attention: str = "xla",
@@ -117,7 +117,9 @@ def policy_server(
 ) -> PolicyServer:
     """The server of `policy` in `mode` ("sync" or "rolling"), compiled before it listens.
 
-    Rolling mode: K = action_horizon / actions_per_slot slots of h = actions_per_slot actions;
+    Rolling mode: K = action_horizon / actions_per_slot slots of h = actions_per_slot actions
+    (default: the h the policy was trained with, `Policy.actions_per_slot`, else 1; the
+    policy's relative dims are converted back, so replies hold absolute actions);
     `pieces` is the prefill split (interleaved design: one piece per tick; threads design: the
     worker dispatches piece by piece, so a rolling step waits behind one piece at most);
     `layout` the rolling kernels' weight layout ("stacked": openpi's arrays and numerics;
@@ -142,12 +144,22 @@ def policy_server(
         clock = MonotonicClock()
     elif mode == "rolling":
         runtime_config = runtime_config or RuntimeConfig()
+        trained = policy.actions_per_slot
+        if actions_per_slot is None:
+            actions_per_slot = trained or 1
+        elif trained is not None and actions_per_slot != trained:
+            raise ValueError(
+                f"actions_per_slot={actions_per_slot}: the policy was trained with slots of "
+                f"{trained} actions (its ravel.json); leave actions_per_slot out"
+            )
         if config.action_horizon % actions_per_slot:
             raise ValueError(
                 f"actions_per_slot={actions_per_slot} does not divide the action horizon "
                 f"{config.action_horizon}"
             )
-        rolling_config = RollingConfig(config.action_horizon // actions_per_slot, actions_per_slot)
+        rolling_config = RollingConfig(
+            config.action_horizon // actions_per_slot, actions_per_slot, policy.relative_dims
+        )
         kernels = RuntimeKernels(policy.model, rolling_config, pieces, layout, attention)
         clock = MonotonicClock()
         if warmup:
@@ -155,6 +167,7 @@ def policy_server(
         metadata.update(
             actions_per_reply=actions_per_slot,
             num_slots=rolling_config.num_slots,
+            relative_dims=None if policy.relative_dims is None else list(policy.relative_dims),
             layout=layout,
             attention=attention,
             design=runtime_config.design,

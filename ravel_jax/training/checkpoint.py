@@ -31,6 +31,7 @@ from ravel_jax.checkpoints.openpi import (
     unflatten,
     write_checkpoint,
 )
+from ravel_jax.checkpoints.training_record import TrainingRecord
 from ravel_jax.config import Pi0Config
 from ravel_jax.errors import CheckpointError, CheckpointMismatchError
 from ravel_jax.models.pi0 import model_params, param_shapes
@@ -168,8 +169,10 @@ def export_inference(
     use_ema: bool = True,
     overwrite: bool = False,
     lora: LoraConfig | None = None,
+    training_record: TrainingRecord | None = None,
 ):
-    """Writes `state`'s model (EMA weights where kept and `use_ema`) as an openpi checkpoint.
+    """Writes `state`'s model (EMA weights where kept and `use_ema`) as an openpi checkpoint,
+    with `training_record` as its `ravel.json` (what serving needs to know of the training run).
 
     A state trained with LoRA needs its `lora` config: the factors are folded into the weights,
     so the checkpoint holds plain weights (`fold_lora`). Every process must call it (the sharded
@@ -181,4 +184,7 @@ def export_inference(
     params = jax.device_get(params)
     if jax.process_index() != 0:
         return None
-    return write_checkpoint(ckpt_dir, params, {asset_id: dict(norm_stats)}, overwrite=overwrite)
+    return write_checkpoint(
+        ckpt_dir, params, {asset_id: dict(norm_stats)}, overwrite=overwrite,
+        training_record=training_record,
+    )

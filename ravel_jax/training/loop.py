@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 from tqdm import tqdm
 
+from ravel_jax.checkpoints.training_record import TrainingRecord
 from ravel_jax.normalize import NormStats
 from ravel_jax.training import sharding
 from ravel_jax.training.checkpoint import TrainCheckpointer, export_inference
@@ -42,7 +43,8 @@ def run(
     `out_dir` gets `checkpoints/` (resumed from when it holds one), `metrics.jsonl` (one line
     per `log_every` steps: step, loss, grad_norm, param_norm, lr, valid_fraction,
     samples_per_s) and at the end `export/` (an openpi checkpoint with `asset_id`; LoRA adapters
-    folded into plain weights).
+    folded into plain weights; `ravel.json` records the horizon, prompt format, slot size
+    and relative dims, `ravel_jax.checkpoints.training_record`).
     `on_step(step, metrics)` runs after each step (step counts completed steps).
     """
     out_dir = pathlib.Path(out_dir)
@@ -121,7 +123,15 @@ def run(
         bar.close()
         prefetcher.close()
         checkpointer.close()
+    record = TrainingRecord(
+        action_horizon=config.model.action_horizon,
+        max_token_len=config.model.max_token_len,
+        discrete_state_input=sampler.transforms.discrete_state_input,
+        actions_per_slot=config.objective.actions_per_slot,
+        relative_dims=config.relative_dims,
+    )
     export_inference(
-        out_dir / "export", state, norm_stats, asset_id, overwrite=True, lora=config.lora
+        out_dir / "export", state, norm_stats, asset_id, overwrite=True, lora=config.lora,
+        training_record=record,
     )
     return state
