@@ -12,6 +12,19 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
     parser.add_argument("--action-horizon", type=int)
     parser.add_argument("--max-token-len", type=int)
+    parser.add_argument(
+        "--delta-action-mask", type=_delta_action_mask,
+        help="openpi's make_bool_mask counts of the dims trained as deltas, e.g. 6,-1,6,-1 for ALOHA",
+    )
+
+
+def _delta_action_mask(spec: str) -> tuple[bool, ...]:
+    from ravel_jax.transforms import parse_delta_action_mask
+
+    try:
+        return parse_delta_action_mask(spec)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def load_policy_from_args(args: argparse.Namespace, **kwargs):
@@ -25,5 +38,6 @@ def load_policy_from_args(args: argparse.Namespace, **kwargs):
         dtype=args.dtype,
         action_horizon=args.action_horizon,
         max_token_len=args.max_token_len,
+        delta_action_mask=args.delta_action_mask,
         **kwargs,
     )

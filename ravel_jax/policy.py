@@ -101,7 +101,9 @@ class Policy:
                     f"noise: expected {(batch, *self._noise_shape)}, found {tuple(noise.shape)}"
                 )
         actions = np.asarray(self._sample(self._params, obs, rng, noise))
-        robot_actions = self.transforms.actions_out(actions)
+        examples = [raw] if isinstance(raw, Mapping) else raw
+        raw_state = np.stack([np.asarray(example["state"], np.float64) for example in examples])
+        robot_actions = self.transforms.actions_out(actions, raw_state)
         if isinstance(raw, Mapping):
             robot_actions = robot_actions[0]
         infer_ms = (time.perf_counter() - start) * 1e3
@@ -118,6 +120,7 @@ def load_policy(
     max_token_len: int | None = None,
     discrete_state_input: bool | None = None,
     robot_action_dim: int | None = None,
+    delta_action_mask: Sequence[bool] | None = None,
     num_steps: int = 10,
     seed: int = 0,
 ) -> Policy:
@@ -132,6 +135,10 @@ def load_policy(
       action_horizon, max_token_len: not stored in the weights; openpi's defaults otherwise
         (50; 200 for pi0.5, 48 for pi0). pi05_libero: 10 and 200; pi05_droid: 15 and 200.
       discrete_state_input: state in the prompt (default: True for pi0.5; False for pi05_libero).
+      delta_action_mask: for checkpoints whose openpi training config made some action dims
+        relative to the state (`DeltaActions`: ALOHA's `make_bool_mask(6, -1, 6, -1)`, the old
+        pi0 LIBERO configs' (6, -1)), the mask; `infer` then adds the raw state back on those
+        dims, as openpi's `AbsoluteActions`. Not in the checkpoint: openpi keeps it in the config.
 
     A checkpoint exported by RAVEL's training carries these three in `ravel.json`, with its
     relative-action dims and slot size (`ravel_jax.checkpoints.training_record`); they are then
@@ -178,6 +185,7 @@ def load_policy(
         tokenizer,
         discrete_state_input=discrete_state_input,
         robot_action_dim=robot_action_dim,
+        delta_action_mask=delta_action_mask,
     )
     model = model_from_params(config, params)
     if record is not None and len(record.relative_dims or ()) > config.action_dim:

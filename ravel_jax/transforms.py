@@ -16,8 +16,9 @@ This is the layout openpi's robot-specific input transforms (`LiberoInputs`, `Dr
 produce; `libero_inputs` maps the LIBERO client's dict to it.
 
 Output: model actions [B, H, action_dim] (normalised) -> unnormalised with the `actions` stats ->
-the robot's first `robot_action_dim` dims. Training: raw action chunks [..., H, d] -> normalised
--> zero-padded to action_dim.
+(openpi's `AbsoluteActions`, for checkpoints trained on delta actions: plus the raw state on the
+`delta_action_mask` dims) -> the robot's first `robot_action_dim` dims. Training: raw action
+chunks [..., H, d] -> normalised -> zero-padded to action_dim.
 """
 
 from __future__ import annotations
@@ -43,7 +44,9 @@ class PolicyTransforms:
 
     `norm_stats` maps "state" and "actions" to their stats (e.g. from `load_norm_stats`).
     `robot_action_dim` is how many action dims the robot takes (openpi's output slicing, e.g. 7
-    for LIBERO). Build it from a model config with `from_config`.
+    for LIBERO). `delta_action_mask`: openpi's mask of the action dims its training config made
+    relative to the raw state (`DeltaActions`; `parse_delta_action_mask`), or None. Build it from
+    a model config with `from_config`.
     """
 
     norm_stats: Mapping[str, NormStats]
@@ -54,12 +57,19 @@ class PolicyTransforms:
     use_quantiles: bool
     discrete_state_input: bool
     image_resolution: tuple[int, int] = IMAGE_RESOLUTION
+    delta_action_mask: tuple[bool, ...] | None = None
 
     def __post_init__(self):
         if self.robot_action_dim > self.action_dim:
             raise ValueError(
                 f"robot_action_dim={self.robot_action_dim} exceeds the model's "
                 f"action_dim={self.action_dim}"
+            )
+        mask = self.delta_action_mask
+        if mask is not None and len(mask) > self.norm_stats["state"].dim:
+            raise ValueError(
+                f"delta_action_mask has {len(mask)} entries but the state has "
+                f"{self.norm_stats['state'].dim} dims"
             )
 
     @classmethod
@@ -71,6 +81,7 @@ class PolicyTransforms:
         *,
         discrete_state_input: bool | None = None,
         robot_action_dim: int | None = None,
+        delta_action_mask: Sequence[bool] | None = None,
     ) -> PolicyTransforms:
         """openpi's choices for `config`: quantiles and discrete state input for pi0.5, z-score
         and no state in the prompt for pi0.
@@ -91,6 +102,7 @@ class PolicyTransforms:
             if discrete_state_input is None
             else discrete_state_input,
             image_resolution=(config.vision.image_size, config.vision.image_size),
+            delta_action_mask=None if delta_action_mask is None else tuple(delta_action_mask),
         )
 
     def example(self, raw: Mapping[str, Any]) -> dict[str, Any]:
@@ -170,10 +182,12 @@ class PolicyTransforms:
             max_token_len=self.tokenizer.max_len,
         )
 
-    def actions_out(self, actions) -> np.ndarray:
+    def actions_out(self, actions, raw_state=None) -> np.ndarray:
         """Model actions [..., H, action_dim] (normalised) -> robot [..., H, robot_action_dim].
 
-        float64 numpy, as openpi's output transforms return them.
+        float64 numpy, as openpi's output transforms return them. `raw_state` [..., d], the
+        state of the observation the actions were sampled from, is needed (and only used) with
+        a `delta_action_mask`.
         """
         actions = np.asarray(actions, dtype=np.float64)
         if actions.shape[-1] != self.action_dim:
@@ -182,6 +196,18 @@ class PolicyTransforms:
                 f"found shape {list(actions.shape)}"
             )
         actions = unnormalize(actions, self.norm_stats["actions"], use_quantiles=self.use_quantiles)
+        if self.delta_action_mask is not None:
+            if raw_state is None:
+                raise ValueError("actions_out: delta actions need the raw state they are relative to")
+            raw_state = np.asarray(raw_state, dtype=np.float64)
+            if raw_state.shape[:-1] != actions.shape[:-2]:
+                raise ObservationError(
+                    f"raw_state: expected leading shape {list(actions.shape[:-2])}, found "
+                    f"{list(raw_state.shape)}"
+                )
+            dims = len(self.delta_action_mask)
+            shift = np.where(self.delta_action_mask, raw_state[..., :dims], 0.0)
+            actions[..., :dims] += shift[..., None, :]
         return actions[..., : self.robot_action_dim]
 
     def actions_in(self, raw_actions) -> np.ndarray:
@@ -230,3 +256,20 @@ def _hwc_uint8(image, key: str) -> np.ndarray:
             f"{key}: expected an [H, W, 3] or [3, H, W] image, found {list(image.shape)}"
         )
     return image if image.shape[-1] == 3 else np.transpose(image, (1, 2, 0))
+
+
+def parse_delta_action_mask(spec: str) -> tuple[bool, ...]:
+    """openpi's `make_bool_mask` notation: "6,-1,6,-1" is 6 True, 1 False, 6 True, 1 False (ALOHA;
+    DROID joint position: "7,-1")."""
+    mask: list[bool] = []
+    for part in spec.split(","):
+        try:
+            count = int(part)
+        except ValueError:
+            raise ValueError(
+                f"delta action mask {spec!r}: {part.strip()!r} is not a signed count"
+            ) from None
+        if count == 0:
+            raise ValueError(f"delta action mask {spec!r}: counts must be non-zero")
+        mask += [count > 0] * abs(count)
+    return tuple(mask)

@@ -86,3 +86,27 @@ def test_bundled_checkpoint_is_the_fixture(fixture_dir):
     for name in ("params/manifest.ocdbt", "assets/fixture_droid_like/norm_stats.json"):
         assert (bundled / name).read_bytes() == (fixture_dir / "checkpoint" / name).read_bytes()
     assert (bundled / "tokenizer.model").read_bytes() == (fixture_dir / "tokenizer" / "standin_spm.model").read_bytes()
+
+
+def test_delta_action_checkpoint_returns_absolute_actions(policy_f32, fixture_dir, reference):
+    """An openpi delta-action config (ALOHA-style mask): infer adds each example's raw state."""
+    delta = ravel_jax.load_policy(
+        fixture_dir / "checkpoint",
+        tokenizer=fixture_dir / "tokenizer" / "standin_spm.model",
+        dtype="float32",
+        action_horizon=10,
+        max_token_len=48,
+        delta_action_mask=(True,) * 6 + (False,),
+    )
+    raw = raw_examples(reference, policy_f32.model.config)
+    plain = policy_f32.infer(raw, noise=reference["sample_noise"])["actions"]
+    got = delta.infer(raw, noise=reference["sample_noise"])["actions"]
+    mask = np.array([1] * 6 + [0, 0], np.float64)
+    np.testing.assert_allclose(got, plain + (mask * reference["raw_state"])[:, None, :], rtol=0, atol=1e-9)
+    single = delta.infer(raw[1], noise=reference["sample_noise"][1])["actions"]
+    np.testing.assert_allclose(single, got[1], rtol=0, atol=1e-5)
+
+    from ravel_jax.serving import policy_server
+
+    with pytest.raises(ValueError, match="rolling mode cannot serve openpi delta actions"):
+        policy_server(delta, "rolling", warmup=False)

@@ -1,12 +1,14 @@
 """Tests of ravel_jax/transforms.py: the openpi pipeline reproduces the fixture's model inputs."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from ravel_jax.config import IMAGE_KEYS, fixture_config
 from ravel_jax.errors import NormStatsError, ObservationError
 from ravel_jax.normalize import NormStatsSet, load_norm_stats
-from ravel_jax.transforms import PolicyTransforms, libero_inputs
+from ravel_jax.transforms import PolicyTransforms, libero_inputs, parse_delta_action_mask
 
 
 @pytest.fixture(scope="module")
@@ -136,3 +138,30 @@ def test_errors_name_the_problem(transforms, reference):
         only_actions.observation(raw_example(reference, 0))
     with pytest.raises(ObservationError, match=r"last dim action_dim=32, found shape \[10, 8\]"):
         transforms.actions_out(np.zeros((10, 8)))
+
+
+def test_delta_action_mask_notation_is_openpis():
+    aloha = parse_delta_action_mask("6,-1,6,-1")
+    assert aloha == (True,) * 6 + (False,) + (True,) * 6 + (False,)
+    assert parse_delta_action_mask("-2, 3") == (False, False, True, True, True)
+    with pytest.raises(ValueError, match="'x' is not a signed count"):
+        parse_delta_action_mask("6,x")
+    with pytest.raises(ValueError, match="counts must be non-zero"):
+        parse_delta_action_mask("6,0")
+
+
+def test_delta_actions_come_back_absolute_against_the_raw_state(transforms, reference):
+    """openpi's AbsoluteActions: unnormalise, then + raw state on the mask's dims."""
+    delta = dataclasses.replace(transforms, delta_action_mask=parse_delta_action_mask("3,-1,2"))
+    raw_state = reference["raw_state"]  # [2, 8]
+    got = delta.actions_out(reference["actions"], raw_state)
+    plain = transforms.actions_out(reference["actions"])
+    mask = np.array([1, 1, 1, 0, 1, 1, 0, 0], np.float64)
+    np.testing.assert_array_equal(got, plain + (mask * raw_state)[:, None, :])
+    assert np.abs(raw_state[:, :3]).min() > 0  # the check is not vacuous
+    with pytest.raises(ValueError, match="delta actions need the raw state"):
+        delta.actions_out(reference["actions"])
+    with pytest.raises(ObservationError, match=r"raw_state: expected leading shape \[2\], found \[8\]"):
+        delta.actions_out(reference["actions"], raw_state[0])
+    with pytest.raises(ValueError, match="delta_action_mask has 9 entries but the state has 8 dims"):
+        dataclasses.replace(transforms, delta_action_mask=(True,) * 9)

@@ -144,6 +144,12 @@ def policy_server(
         clock = MonotonicClock()
     elif mode == "rolling":
         runtime_config = runtime_config or RuntimeConfig()
+        if policy.transforms.delta_action_mask is not None:
+            raise ValueError(
+                "rolling mode cannot serve openpi delta actions (delta_action_mask): a slot is "
+                "denoised across several observations, so no one raw state makes it absolute; "
+                "serve it in sync mode, or fine-tune with relative_dims (RAVEL's relative mode)"
+            )
         trained = policy.actions_per_slot
         if actions_per_slot is None:
             actions_per_slot = trained or 1
