@@ -10,7 +10,9 @@ Designs (DESIGN.md section 4): "threads P" (a context worker thread encodes the 
 observation while the loop steps, in one call for P = 1 or piece by piece, waiting for each, so
 that a rolling step queues behind one piece at most) and "interleaved P" (the prefill in P
 pieces, one piece plus one rolling step per tick in one jitted call; the tick of the last piece
-steps against the context it finishes; a context every P ticks).
+steps against the context it finishes; a context every P ticks). --balance measured (the
+default) cuts the pieces by unit times measured on the device rather than by FLOPs; the table
+names each split.
 
 Reported per design: observation age P50 / P95 (paper appendix: dispatch time minus the source
 observation's receipt time), achieved control rate, tick duration P50 / P95 / max, tick jitter
@@ -33,6 +35,14 @@ from flax import nnx
 
 from ravel_jax.rolling import RollingConfig
 from ravel_jax.runtime import ActionLoop, MonotonicClock, RuntimeConfig, RuntimeKernels, run_fixed_rate
+
+
+def describe_piece(piece) -> str:
+    """"3c+8L": a piece of three SigLIP passes and eight Gemma layers."""
+    parts = [f"{len(piece.cameras)}c"] if piece.cameras else []
+    if piece.layers is not None:
+        parts.append(f"{piece.layers[1] - piece.layers[0]}L")
+    return "+".join(parts)
 
 
 def run_design(kernels, config: RuntimeConfig, frames, ticks: int, camera_hz: float):
@@ -77,6 +87,10 @@ def main(argv=None) -> None:
     parser.add_argument("--max-offset", type=int, default=1000, help="hold past this many steps")
     parser.add_argument("--layout", choices=["serving", "stacked"], default="serving")
     parser.add_argument("--attention", choices=["xla", "cudnn"], default="xla")
+    parser.add_argument(
+        "--balance", choices=["flops", "measured"], default="measured",
+        help="how the prefill is cut into pieces (measured: unit times on this device)",
+    )
     parser.add_argument("--results", help="Markdown file to append the table to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     args = parser.parse_args(argv)
@@ -89,13 +103,17 @@ def main(argv=None) -> None:
     designs = [("threads", p) for p in args.threads_pieces] + [("interleaved", p) for p in args.pieces]
     rows = []
     for design, pieces in designs:
-        kernels = RuntimeKernels(model, rolling_config, pieces, args.layout, args.attention)
+        kernels = RuntimeKernels(
+            model, rolling_config, pieces, args.layout, args.attention, args.balance
+        )
         config = RuntimeConfig(control_hz=args.control_hz, max_offset=args.max_offset, design=design)
         run_design(kernels, config, frames, args.warmup, args.camera_hz)
         summary, skipped, contexts = run_design(kernels, config, frames, args.ticks, args.camera_hz)
         name = f"{design} {len(kernels.pieces)}"
-        rows.append((name, summary, skipped, contexts))
-        print(f"{name}: {summary}, skipped {skipped}, contexts {contexts}", flush=True)
+        split = " / ".join(describe_piece(piece) for piece in kernels.pieces)
+        rows.append((name, split, summary, skipped, contexts))
+        costs = kernels.unit_costs and tuple(f"{c * 1e3:.3f} ms" for c in kernels.unit_costs)
+        print(f"{name} [{split}; unit costs {costs}]: {summary}, skipped {skipped}, contexts {contexts}", flush=True)
 
     card = card_name()
     commit = os.environ.get("RAVEL_COMMIT", "unknown")
@@ -103,21 +121,21 @@ def main(argv=None) -> None:
     size = "fixture size (smoke run)" if args.small else "pi0.5 size, bf16"
     header = (
         f"\n### Async runtime, threads vs interleaved, {size}, {args.layout} layout, "
-        f"{args.attention} attention\n\n"
+        f"{args.attention} attention, pieces cut by {args.balance} cost\n\n"
         f"{card}, {date}, commit {commit}; {args.ticks} ticks at {args.control_hz:g} Hz, camera "
         f"{args.camera_hz:g} Hz, batch 1, 3 cameras, {model_config.max_token_len} text tokens, "
         f"K={rolling_config.num_slots}, h={rolling_config.actions_per_slot}, jax {jax.__version__}. "
         "Age: dispatch minus source-observation receipt. Jitter: std of dispatch intervals; late: "
         "P95 of tick start after its slot. Goal: age P95 <= 30 ms, 0 misses.\n\n"
-        "| design | rate Hz | age P50 ms | age P95 ms | tick P50 ms | tick P95 ms | tick max ms "
-        "| jitter ms | late P95 ms | misses | skipped | held | contexts |\n"
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
+        "| design | pieces (c: cameras, L: layers) | rate Hz | age P50 ms | age P95 ms | tick P50 ms "
+        "| tick P95 ms | tick max ms | jitter ms | late P95 ms | misses | skipped | held | contexts |\n"
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
     )
     lines = [
-        f"| {name} | {s['rate_hz']:.2f} | {s['age_p50']:.2f} | {s['age_p95']:.2f} | "
+        f"| {name} | {split} | {s['rate_hz']:.2f} | {s['age_p50']:.2f} | {s['age_p95']:.2f} | "
         f"{s['tick_p50']:.3f} | {s['tick_p95']:.3f} | {s['tick_max']:.3f} | {s['interval_std']:.3f} | "
         f"{s['start_late_p95']:.3f} | {s['misses']} | {skipped} | {s['held']} | {contexts} |"
-        for name, s, skipped, contexts in rows
+        for name, split, s, skipped, contexts in rows
     ]
     table = header + "\n".join(lines) + "\n"
     print(table)

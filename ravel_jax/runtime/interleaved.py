@@ -4,8 +4,9 @@ Axis letters: B batch, P prefix length, D VLM width, L VLM layers, K kv heads, H
 
 The prefill (`Pi0.encode_prefix`) is a sequence of units: one SigLIP pass per camera, then the
 L Gemma layers over the whole prefix. `plan_pieces` groups the units, in order, into N
-contiguous pieces of about equal FLOPs; each control tick then runs one piece next to one
-rolling step, so a context is refreshed every N ticks at a near-constant cost per tick.
+contiguous pieces of about equal cost (FLOPs, or times measured on the device); each control
+tick then runs one piece next to one rolling step, so a context is refreshed every N ticks at a
+near-constant cost per tick.
 
 Between pieces the work in progress is a `PrefillCarry` of fixed shape: the prefix token stream
 (embedded tokens before the first layer, then the residual after the last layer run) and the
@@ -53,14 +54,23 @@ def unit_flops(config: Pi0Config) -> tuple[float, float]:
     return float(siglip), float(layer)
 
 
-def plan_pieces(config: Pi0Config, num_pieces: int) -> tuple[Piece, ...]:
+def plan_pieces(
+    config: Pi0Config, num_pieces: int, unit_costs: tuple[float, float] | None = None
+) -> tuple[Piece, ...]:
     """The prefill's units (cameras, then layers) in `num_pieces` contiguous groups of about
-    equal FLOPs (`unit_flops`); every piece has at least one unit."""
+    equal cost; every piece has at least one unit.
+
+    unit_costs: (cost of one SigLIP pass, cost of one Gemma layer) in any one unit, e.g. the
+    seconds `ravel_jax.runtime.kernels.measure_unit_costs` finds on the device; None: FLOPs
+    (`unit_flops`), which undercounts SigLIP where its smaller matmuls run less efficiently.
+    """
     cameras, depth = config.image_keys, config.vlm.depth
     units = len(cameras) + depth
     if not 1 <= num_pieces <= units:
         raise ValueError(f"pieces must be in 1..{units} (cameras + layers), got {num_pieces}")
-    siglip, layer = unit_flops(config)
+    siglip, layer = unit_flops(config) if unit_costs is None else unit_costs
+    if not (siglip > 0 and layer > 0):
+        raise ValueError(f"unit costs must be positive, got {(siglip, layer)}")
     cost = np.cumsum([siglip] * len(cameras) + [layer] * depth)
     bounds = [0]
     for i in range(1, num_pieces):

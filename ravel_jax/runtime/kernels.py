@@ -29,17 +29,28 @@ releases is conditioned on an observation one tick younger.
 
 from __future__ import annotations
 
+import statistics
+import time
+
 import jax
 
 from ravel_jax.models.pi0 import Pi0
+from ravel_jax.observation import Observation
 from ravel_jax.rolling import RollingConfig, RollingPolicy, rolling_update
-from ravel_jax.runtime.interleaved import finish, plan_pieces, run_piece, start_carry
+from ravel_jax.runtime.interleaved import Piece, finish, plan_pieces, run_piece, start_carry
+
+BALANCES = ("flops", "measured")
 
 
 class RuntimeKernels:
     """Compiled entry points for `model` with `rolling_config`, the prefill in `pieces` pieces,
     the weights in `layout` ("stacked" or "serving") and attention computed by `attention`
-    ("xla" or "cudnn"), as `RollingPolicy` takes them."""
+    ("xla" or "cudnn"), as `RollingPolicy` takes them.
+
+    balance: how the pieces are cut: "flops" (`plan_pieces`' default) or "measured" (each unit
+    timed on this device first, `measure_unit_costs`: a piece then takes about 1 / N of the
+    prefill's time, which is what a control tick has to fit). `unit_costs` holds the costs used.
+    """
 
     def __init__(
         self,
@@ -48,12 +59,19 @@ class RuntimeKernels:
         pieces: int = 1,
         layout: str = "stacked",
         attention: str = "xla",
+        balance: str = "flops",
     ):
+        if balance not in BALANCES:
+            raise ValueError(f"balance must be one of {BALANCES}, got {balance!r}")
         self.policy = RollingPolicy(model, rolling_config, layout, attention)
         self.params = self.policy.params
         self.model_config = model.config
         self.rolling_config = rolling_config
-        self.pieces = plan_pieces(model.config, pieces)
+        self.balance = balance
+        self.unit_costs = (
+            measure_unit_costs(self.policy) if balance == "measured" and pieces > 1 else None
+        )
+        self.pieces = plan_pieces(model.config, pieces, self.unit_costs)
         self.encode = self.policy.encode_context
         self.step = self.policy.rolling_step
         merge = self.policy.merge
@@ -108,3 +126,28 @@ class RuntimeKernels:
 
     def init_state(self, rng, batch: int, robot_state=None):
         return self.policy.init_state(rng, batch, robot_state)
+
+
+def measure_unit_costs(policy: RollingPolicy, repeats: int = 5) -> tuple[float, float]:
+    """(seconds of one SigLIP pass, seconds of one Gemma layer over the prefix) on this device,
+    in the policy's layout and attention: every camera's pass, then the whole layer stack, each
+    compiled, run once to warm up and timed as the median of `repeats` calls (batch 1)."""
+    config = policy.model_config
+    obs = Observation.zeros(config, 1)
+    everything = (Piece(config.image_keys, None), Piece((), (0, config.vlm.depth)))
+    seconds = []
+    for piece in everything:
+
+        def run(params, obs, piece=piece):
+            model = policy.merge(params)
+            return run_piece(model, piece, start_carry(model, obs), obs)
+
+        fn = jax.jit(run)
+        jax.block_until_ready(fn(policy.params, obs))
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            jax.block_until_ready(fn(policy.params, obs))
+            times.append(time.perf_counter() - start)
+        seconds.append(statistics.median(times))
+    return seconds[0] / len(config.image_keys), seconds[1] / config.vlm.depth
