@@ -34,6 +34,10 @@ def main(argv=None) -> None:
         help="rolling: attention kernels (xla: openpi's numerics; cudnn: fused, NVIDIA GPUs only)",
     )
     parser.add_argument(
+        "--balance", choices=["flops", "measured"], default="measured",
+        help="rolling: cut the prefill pieces by FLOPs or by unit times measured at start-up",
+    )
+    parser.add_argument(
         "--actions-per-slot", type=int,
         help="rolling: h (default: the checkpoint's ravel.json, else 1)",
     )
@@ -67,6 +71,7 @@ def main(argv=None) -> None:
         pieces=args.pieces,
         layout=args.layout,
         attention=args.attention,
+        balance=args.balance,
         host=args.host,
         port=args.port,
         max_request_bytes=int(args.max_request_mb * 1024 * 1024),

@@ -24,7 +24,7 @@ from ravel_jax.runtime import (
     TimingLog,
     run_fixed_rate,
 )
-from ravel_jax.runtime.interleaved import finish, plan_pieces, run_piece, start_carry
+from ravel_jax.runtime.interleaved import Piece, finish, plan_pieces, run_piece, start_carry
 
 K = 10
 HZ = 10.0
@@ -146,6 +146,28 @@ def test_plan_rejects_piece_counts_outside_the_units(model):
     for bad in (0, units + 1):
         with pytest.raises(ValueError, match=f"pieces must be in 1..{units}"):
             plan_pieces(model.config, bad)
+
+
+def test_plan_balances_the_given_unit_costs(model):
+    """SigLIP passes 7x a layer's cost: 2 pieces split the cameras; by FLOPs they share one."""
+    config = model.config
+    cams = config.image_keys
+    assert plan_pieces(config, 2, (7.0, 1.0)) == (
+        Piece(cams[:2], None), Piece(cams[2:], (0, config.vlm.depth))
+    )
+    assert plan_pieces(config, 2)[0] == Piece(cams, (0, 2))
+    with pytest.raises(ValueError, match="unit costs must be positive"):
+        plan_pieces(config, 2, (0.0, 1.0))
+
+
+def test_measured_balance_times_the_units_on_this_device(model):
+    kernels = RuntimeKernels(model, RollingConfig(K, 1), pieces=3, balance="measured")
+    camera, layer = kernels.unit_costs
+    assert 0 < camera < 10 and 0 < layer < 10  # seconds
+    assert kernels.pieces == plan_pieces(model.config, 3, kernels.unit_costs)
+    assert RuntimeKernels(model, RollingConfig(K, 1), pieces=1, balance="measured").unit_costs is None
+    with pytest.raises(ValueError, match="balance must be one of"):
+        RuntimeKernels(model, RollingConfig(K, 1), pieces=2, balance="time")
 
 
 def test_offsets_count_from_each_context_observation(kernels, monkeypatch):

@@ -115,7 +115,7 @@ def test_rolling_mode_returns_one_slot_per_step(openpi_client, policy, rolling_s
     metadata = client.get_server_metadata()
     assert metadata["mode"] == "rolling" and metadata["design"] == "threads" and metadata["attention"] == "xla"
     assert metadata["actions_per_reply"] == 1 and metadata["num_slots"] == 10
-    assert metadata["layout"] == "serving"
+    assert metadata["layout"] == "serving" and metadata["balance"] == "flops"
     replies = [client.infer(raw_observation(policy, seed)) for seed in range(4)]
     assert len(context_workers()) >= 1
     client._ws.close()

@@ -110,6 +110,7 @@ def policy_server(
     pieces: int = 4,
     layout: str = "stacked",
     attention: str = "xla",
+    balance: str = "flops",
     host: str = "127.0.0.1",
     port: int = 0,
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES,
@@ -124,7 +125,8 @@ def policy_server(
     worker dispatches piece by piece, so a rolling step waits behind one piece at most);
     `layout` the rolling kernels' weight layout ("stacked": openpi's arrays and numerics;
     "serving": fused and unrolled, faster on a GPU) and `attention` their attention ("xla":
-    openpi's numerics; "cudnn": fused kernels, GPU only), see `RollingPolicy`. The metadata
+    openpi's numerics; "cudnn": fused kernels, GPU only), see `RollingPolicy`; `balance` how
+    the pieces are cut ("flops", or "measured" on this device, `RuntimeKernels`). The metadata
     frame names the mode and its settings.
     """
     config = policy.model.config
@@ -166,7 +168,7 @@ def policy_server(
         rolling_config = RollingConfig(
             config.action_horizon // actions_per_slot, actions_per_slot, policy.relative_dims
         )
-        kernels = RuntimeKernels(policy.model, rolling_config, pieces, layout, attention)
+        kernels = RuntimeKernels(policy.model, rolling_config, pieces, layout, attention, balance)
         clock = MonotonicClock()
         if warmup:
             compile_loop(kernels, runtime_config)
@@ -181,6 +183,7 @@ def policy_server(
             delta0=runtime_config.delta0,
             max_offset=runtime_config.max_offset,
             pieces=len(kernels.pieces),
+            balance=balance,
         )
         make_session = lambda: RollingSession(policy, kernels, runtime_config, clock)  # noqa: E731
     else:
