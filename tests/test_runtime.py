@@ -316,6 +316,41 @@ def test_interleaved_refreshes_the_context_every_n_ticks(kernels):
     assert math.isclose(summary["age_p50"], 100.0, rel_tol=1e-9)  # ages 0, 100, 200, 100, 200, ...
 
 
+def test_interleaved_tick_releases_the_step_before_its_piece(kernels, monkeypatch):
+    """A non-finishing tick dispatches the step first and the piece after it, so the action
+    does not wait for the piece; the finishing tick runs the last piece and the step in one."""
+    events = []
+    step, only, finishing = kernels.step, kernels.piece_only, kernels.finishing_tick
+
+    def recording_step(*args):
+        events.append("step")
+        return step(*args)
+
+    def recording_only(i):
+        def run(*args):
+            events.append(f"piece {i}")
+            return only(i)(*args)
+
+        return run
+
+    def recording_finishing(*args):
+        events.append("last piece + step")
+        return finishing(*args)
+
+    monkeypatch.setattr(kernels, "step", recording_step)
+    monkeypatch.setattr(kernels, "piece_only", recording_only)
+    monkeypatch.setattr(kernels, "finishing_tick", recording_finishing)
+    config = kernels.model_config
+    clock = ManualClock()
+    loop = ActionLoop(kernels, RuntimeConfig(control_hz=HZ, max_offset=50, design="interleaved"), clock=clock)
+    loop.observe(observation(config, 0))
+    loop.start()
+    events.clear()
+    run_fixed_rate(loop, 4, lambda k, slot: loop.observe(observation(config, k + 1)))
+    loop.close()
+    assert events == ["step", "piece 0", "last piece + step"] * 2
+
+
 def copied(tree):
     """A fresh copy of every array (the kernels donate the rolling state)."""
     return jax.tree.map(lambda x: jnp.array(x, copy=True), tree)

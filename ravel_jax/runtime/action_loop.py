@@ -14,10 +14,13 @@ Designs (DESIGN.md section 4), `RuntimeConfig.design`:
     pieces the worker dispatches the prefill piece by piece and waits for each, so on a single
     device stream a rolling step queues behind at most one piece instead of the whole prefill.
   "interleaved": no thread; each tick runs one piece of the prefill of the newest observation
-    next to its rolling update, in one jitted call (`RuntimeKernels.piece_tick`), so a context
-    is published every `pieces` ticks while observations keep coming. The tick that runs the
-    last piece steps against the context it has just finished (`finishing_tick`), so with N
-    pieces a context is used at offsets N - 1 .. 2N - 2.
+    next to its rolling update, so a context is published every `pieces` ticks while
+    observations keep coming. A piece other than the last is dispatched after the tick's step,
+    so the action is released as soon as the step is done and the piece runs on the device
+    while the loop waits for the next tick (the next step queues behind it). The tick that runs
+    the last piece steps against the context it has just finished (`finishing_tick`, one jitted
+    call). With N pieces a context is used at offsets N - 1 .. 2N - 2; at the later ones the
+    action is out one step after the tick starts.
 
 Faults: a slow or failed encode leaves the last context in use, so p keeps growing. Once
 p > max_offset the loop holds: it re-dispatches the last action (with its original source
@@ -220,22 +223,21 @@ class ActionLoop:
             self._held_since = None
         delta = self._delta(p, newest.obs.batch_size)
         params = self.kernels.params
-        if job is None:
-            actions, self._state = self.kernels.step(
-                params, self._state, published.context, delta, newest.obs.state, newest.fop_obs
-            )
-        elif finishing:
+        if finishing:
             actions, self._state, context = self.kernels.finishing_tick(
                 params, job.carry, job.source.obs, self._state, delta, newest.obs.state,
                 newest.fop_obs,
             )
             self._finish_piece(job, context)
         else:
-            actions, self._state, carry = self.kernels.piece_tick(job.piece)(
-                params, job.carry, job.source.obs, self._state, published.context, delta,
-                newest.obs.state, newest.fop_obs,
+            actions, self._state = self.kernels.step(
+                params, self._state, published.context, delta, newest.obs.state, newest.fop_obs
             )
-            self._finish_piece(job, carry)
+            if job is not None:
+                # Queued behind the step: the action is out when the step is done, and the
+                # piece runs while the loop waits for the next tick.
+                carry = self.kernels.piece_only(job.piece)(params, job.carry, job.source.obs)
+                self._finish_piece(job, carry)
         actions = np.asarray(actions)
         record = self._record(started, source_time, p, False, scheduled_at, deadline)
         self._last = Dispatch(actions, record)
