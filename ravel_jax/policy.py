@@ -26,8 +26,8 @@ import numpy as np
 from flax import nnx
 
 from ravel_jax.checkpoints.openpi import read_checkpoint
-from ravel_jax.errors import CheckpointError, ObservationError
 from ravel_jax.checkpoints.training_record import TrainingRecord, read_training_record
+from ravel_jax.errors import CheckpointError, ObservationError
 from ravel_jax.models.pi0 import Pi0, model_from_params
 from ravel_jax.rolling import relative_mask, to_absolute
 from ravel_jax.transforms import PolicyTransforms
@@ -67,7 +67,7 @@ class Policy:
         config = self.model.config
         num_steps = self.num_steps
         relative_dims = self.relative_dims
-        relative_mask(relative_dims, config.action_dim)
+        relative_mask(relative_dims, config.action_dim)  # raises if longer than the action
 
         @jax.jit
         def sample(params, obs, rng, noise):
