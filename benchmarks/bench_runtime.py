@@ -100,7 +100,8 @@ def main(argv=None) -> None:
     graphdef, params = random_params(model_config, seed=0)
     model = nnx.merge(graphdef, params)
     frames = [random_observation(model_config, seed) for seed in range(args.frames)]
-    designs = [("threads", p) for p in args.threads_pieces] + [("interleaved", p) for p in args.pieces]
+    # Interleaved first: on a short device lease, its 10,000 ticks are the ones to have.
+    designs = [("interleaved", p) for p in args.pieces] + [("threads", p) for p in args.threads_pieces]
     rows = []
     for design, pieces in designs:
         kernels = RuntimeKernels(
