@@ -26,7 +26,11 @@ import numpy as np
 from flax import nnx
 
 from ravel_jax.checkpoints.openpi import read_checkpoint
-from ravel_jax.checkpoints.training_record import TrainingRecord, read_training_record
+from ravel_jax.checkpoints.training_record import (
+    TRAINING_RECORD_FILENAME,
+    read_training_record,
+    reconcile,
+)
 from ravel_jax.errors import CheckpointError, ObservationError
 from ravel_jax.models.pi0 import Pi0, model_from_params
 from ravel_jax.rolling import relative_mask, to_absolute
@@ -154,13 +158,16 @@ def load_policy(
         raise ValueError("tokenizer: give the path of the checkpoint's SentencePiece model")
     record = read_training_record(checkpoint_dir)
     if record is not None:
-        action_horizon, max_token_len, discrete_state_input = _reconcile(
-            checkpoint_dir,
+        recorded = reconcile(
             record,
+            f"{checkpoint_dir}/{TRAINING_RECORD_FILENAME}",
             action_horizon=action_horizon,
             max_token_len=max_token_len,
             discrete_state_input=discrete_state_input,
         )
+        action_horizon = recorded["action_horizon"]
+        max_token_len = recorded["max_token_len"]
+        discrete_state_input = recorded["discrete_state_input"]
     overrides = {}
     if action_horizon is not None:
         overrides["action_horizon"] = action_horizon
@@ -190,7 +197,7 @@ def load_policy(
     model = model_from_params(config, params)
     if record is not None and len(record.relative_dims or ()) > config.action_dim:
         raise CheckpointError(
-            f"{checkpoint_dir}/ravel.json: relative_dims has {len(record.relative_dims)} entries "
+            f"{checkpoint_dir}/{TRAINING_RECORD_FILENAME}: relative_dims has {len(record.relative_dims)} entries "
             f"but the model's action_dim is {config.action_dim}"
         )
     return Policy(
@@ -203,15 +210,3 @@ def load_policy(
         actions_per_slot=None if record is None else record.actions_per_slot,
     )
 
-
-def _reconcile(checkpoint_dir, record: TrainingRecord, **given) -> tuple:
-    """The record's (action_horizon, max_token_len, discrete_state_input), where `given`
-    (None: not given) agrees with it."""
-    for key, value in given.items():
-        recorded = getattr(record, key)
-        if value is not None and value != recorded:
-            raise CheckpointError(
-                f"{key}={value!r} contradicts {checkpoint_dir}/ravel.json, which records "
-                f"{recorded!r}: the model was trained with that; leave {key} out"
-            )
-    return record.action_horizon, record.max_token_len, record.discrete_state_input

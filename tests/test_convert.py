@@ -14,6 +14,7 @@ import safetensors.numpy
 from convert import cli
 from ravel_jax.checkpoints import openpi, pytorch
 from ravel_jax.checkpoints.safetensors_io import SafetensorsReader
+from ravel_jax.checkpoints.training_record import TrainingRecord, read_training_record, write_training_record
 from ravel_jax.errors import CheckpointError, CheckpointMismatchError
 
 FIXTURE_HEADS = pytorch.HeadLayout(head_dim=16, vision_heads=3, source="fixture sizes")
@@ -328,6 +329,22 @@ def test_extensions_travel_under_ravel_prefix(fixture_ckpt, fixture_params, tmp_
     _assert_trees_bitwise_equal(_read_flat(back), source)
     report = pytorch.inspect_checkpoint(pt)
     assert sorted(report.extensions) == sorted(set(source) - set(fixture_params))
+
+
+def test_training_record_travels_both_ways(fixture_ckpt, fixture_params, tmp_path):
+    """ravel.json (relative dims, slot size, horizon) survives to-pytorch and back, and sets
+    config.json's horizon; a contradicting --action-horizon is refused."""
+    ckpt = _write_ckpt(tmp_path / "src", fixture_params, fixture_ckpt)
+    record = TrainingRecord(10, 48, False, actions_per_slot=2, relative_dims=(True, False))
+    write_training_record(ckpt, record)
+    pt = pytorch.export_checkpoint(ckpt, tmp_path / "pt", progress=False)
+    assert read_training_record(pt) == record
+    assert json.loads((pt / "config.json").read_text())["action_horizon"] == 10
+    back = pytorch.import_checkpoint(pt, tmp_path / "back", progress=False)
+    assert read_training_record(back) == record
+    with pytest.raises(CheckpointError, match="action_horizon=50 contradicts .*ravel.json, which records 10"):
+        pytorch.export_checkpoint(ckpt, tmp_path / "pt50", action_horizon=50, progress=False)
+    assert not (tmp_path / "pt50").exists()
 
 
 def test_unknown_jax_leaf_is_an_error_unless_kept(fixture_ckpt, fixture_params, tmp_path):

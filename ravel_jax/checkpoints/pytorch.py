@@ -69,6 +69,12 @@ from ravel_jax.config import (
 )
 from ravel_jax.checkpoints import openpi
 from ravel_jax.checkpoints.safetensors_io import SafetensorsReader, SafetensorsWriter
+from ravel_jax.checkpoints.training_record import (
+    TRAINING_RECORD_FILENAME,
+    read_training_record,
+    reconcile,
+    write_training_record,
+)
 from ravel_jax.errors import CheckpointError, CheckpointMismatchError
 
 LEROBOT_PREFIX = "model."
@@ -753,7 +759,8 @@ def export_checkpoint(
 
     Writes `<out_dir>/model.safetensors` (openpi's PyTorch names, under `model.` when `lerobot`),
     `<out_dir>/config.json` (openpi's form, or LeRobot's PI05Config / PI0Config form when
-    `lerobot`) and a copy of `assets/`. `dtype` (None: as stored) casts every tensor. The full
+    `lerobot`) and a copy of `assets/` and of `ravel.json` (whose horizon and prompt length
+    are then the defaults of `config_fields`). `dtype` (None: as stored) casts every tensor. The full
     `Pi0Config` is recorded in the safetensors metadata under `ravel_config`; `config_fields`
     sets what the weights do not fix (`action_horizon`, `max_token_len`). Leaves stream one at a
     time from the orbax store into the file. Everything is checked before anything is written;
@@ -764,6 +771,18 @@ def export_checkpoint(
     params_dir = ckpt_dir / openpi.PARAMS_KEY
     if not params_dir.is_dir():
         raise CheckpointError(f"{ckpt_dir}: no {openpi.PARAMS_KEY}/ directory (not an openpi checkpoint)")
+    record = read_training_record(ckpt_dir)
+    if record is not None:
+        source = f"{ckpt_dir}/{TRAINING_RECORD_FILENAME}"
+        config_fields = {
+            **config_fields,
+            **reconcile(
+                record,
+                source,
+                action_horizon=config_fields.get("action_horizon"),
+                max_token_len=config_fields.get("max_token_len"),
+            ),
+        }
     metadata = openpi.param_metadata(params_dir)
     config = openpi.infer_config(metadata, **config_fields)
     plan = plan_export(metadata, LEROBOT_PREFIX if lerobot else "", keep_extra)
@@ -800,6 +819,8 @@ def export_checkpoint(
         writer.close()
         (staged / CONFIG_NAME).write_text(json.dumps(config_json, indent=2) + "\n")
         _copy_assets(assets, staged)
+        if record is not None:
+            write_training_record(staged, record)
 
     return openpi._staged_write(out_dir, overwrite, fill)
 
@@ -876,7 +897,8 @@ def import_checkpoint(
     """PyTorch checkpoint (directory with model.safetensors, or the file) -> openpi checkpoint.
 
     Accepts openpi's PyTorch layout and LeRobot's (`model.` prefix). Writes `<out_dir>/params`
-    (orbax, pure dict, numpy leaves) and copies `assets/` found beside the safetensors file.
+    (orbax, pure dict, numpy leaves) and copies `assets/` and `ravel.json` found beside the
+    safetensors file.
     `dtype` (None: as stored) casts every leaf; `heads` as in `plan_torch_checkpoint`. Streams:
     each JAX leaf is assembled from its torch tensors only when `openpi.write_params` stores it
     (an `openpi.LazyLeaf`) and is released before the next, so the weights are never held
@@ -887,10 +909,12 @@ def import_checkpoint(
     if out_dir.exists() and not overwrite:
         raise CheckpointError(f"{out_dir}: already exists (pass --overwrite to replace it)")
     assets = openpi.list_assets(plan.directory)
+    record = read_training_record(plan.directory)
     with SafetensorsReader(plan.file) as reader:
         leaves = {m.jax_path: _lazy_leaf(m, reader, dtype) for m in plan.maps}
         return openpi.write_checkpoint(
-            out_dir, openpi.unflatten(leaves), assets, overwrite=overwrite, progress=progress
+            out_dir, openpi.unflatten(leaves), assets, overwrite=overwrite, progress=progress,
+            training_record=record,
         )
 
 

@@ -90,6 +90,21 @@ def parse_training_record(record, source: str) -> TrainingRecord:
     return parsed
 
 
+def reconcile(record: TrainingRecord, source: str, **given) -> dict:
+    """{key: the record's value} for each keyword, where `given` (None: not given) agrees with
+    the record; a contradiction is an error naming `source` and the key."""
+    values = {}
+    for key, value in given.items():
+        recorded = getattr(record, key)
+        if value is not None and value != recorded:
+            raise CheckpointError(
+                f"{key}={value!r} contradicts {source}, which records {recorded!r}: the model "
+                f"was trained with that; leave {key} out"
+            )
+        values[key] = recorded
+    return values
+
+
 def read_training_record(ckpt_dir) -> TrainingRecord | None:
     """`<ckpt_dir>/ravel.json` parsed, or None where the checkpoint has none (openpi's)."""
     path = pathlib.Path(ckpt_dir) / TRAINING_RECORD_FILENAME
