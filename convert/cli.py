@@ -94,6 +94,17 @@ def _describe(report: pytorch.Inspection) -> str:
         f"horizon:     {config.action_horizon}, max_token_len {config.max_token_len}",
         f"extensions:  {', '.join(report.extensions) if report.extensions else 'none'}",
     ]
+    record = report.training_record
+    if record is None:
+        lines.append("trained:     no ravel.json (horizon and prompt length are defaults)")
+    else:
+        relative = "none" if record.relative_dims is None else "".join(
+            "R" if dim else "." for dim in record.relative_dims
+        )
+        lines.append(
+            f"trained:     ravel.json: slots of {record.actions_per_slot} actions, state in "
+            f"prompt {record.discrete_state_input}, relative dims {relative}"
+        )
     return "\n".join(lines)
 
 

@@ -477,6 +477,12 @@ def test_cli_converts_both_ways_and_inspects(fixture_ckpt, fixture_params, tmp_p
     assert cli.main(["inspect", str(back)]) == 0
     text = capsys.readouterr().out
     assert "format:      openpi (orbax params)" in text and "parameters:  616,720 (51 stored tensors" in text
+    assert "trained:     no ravel.json" in text
+    write_training_record(back, TrainingRecord(10, 48, False, 2, (True, True, False)))
+    assert cli.main(["inspect", str(back)]) == 0
+    text = capsys.readouterr().out
+    assert "horizon:     10, max_token_len 48" in text
+    assert "trained:     ravel.json: slots of 2 actions, state in prompt False, relative dims RR." in text
 
 
 def test_cli_reports_errors_on_stderr(fixture_ckpt, fixture_dir, tmp_path, capsys):

@@ -71,6 +71,7 @@ from ravel_jax.checkpoints import openpi
 from ravel_jax.checkpoints.safetensors_io import SafetensorsReader, SafetensorsWriter
 from ravel_jax.checkpoints.training_record import (
     TRAINING_RECORD_FILENAME,
+    TrainingRecord,
     read_training_record,
     reconcile,
     write_training_record,
@@ -941,6 +942,7 @@ class Inspection:
     num_tensors: int  # leaves (JAX) or tensors (PyTorch file)
     dtypes: tuple[str, ...]
     extensions: tuple[str, ...]  # RAVEL additions and kept extra keys (JAX paths)
+    training_record: TrainingRecord | None = None  # the checkpoint's ravel.json
 
 
 def inspect_checkpoint(path, heads: HeadLayout | None = None) -> Inspection:
@@ -952,14 +954,21 @@ def inspect_checkpoint(path, heads: HeadLayout | None = None) -> Inspection:
     if params_dir.is_dir() and (params_dir / "_METADATA").is_file():
         metadata = openpi.param_metadata(params_dir)
         shapes = {p: shape for p, (shape, _) in metadata.items()}
+        record = read_training_record(params_dir.parent)
+        fields = (
+            {}
+            if record is None
+            else {"action_horizon": record.action_horizon, "max_token_len": record.max_token_len}
+        )
         return Inspection(
             "openpi (orbax params)",
             path,
-            openpi.infer_config(metadata),
+            openpi.infer_config(metadata, **fields),
             sum(math.prod(s) for s in shapes.values()),
             len(shapes),
             tuple(sorted({dt.name for _, dt in metadata.values()})),
             tuple(p for p in shapes if p not in _RULES_BY_PATH),
+            record,
         )
     if path.is_dir() and not (path / SAFETENSORS_NAME).is_file():
         raise CheckpointError(
@@ -979,4 +988,5 @@ def inspect_checkpoint(path, heads: HeadLayout | None = None) -> Inspection:
         num_tensors,
         dtypes,
         tuple(m.jax_path for m in plan.maps if m.jax_path not in _RULES_BY_PATH),
+        read_training_record(plan.directory),
     )
