@@ -83,3 +83,37 @@ def test_attention_choice_is_checked_and_leaves_the_callers_model(model):
     assert served.PaliGemma.llm.layers.attn.implementation == "cudnn"
     assert served.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0.implementation == "cudnn"
     assert model.PaliGemma.llm.layers.attn.implementation == "xla"
+
+
+def test_cudnn_call_computes_openpis_attention(model, monkeypatch):
+    """The "cudnn" path's call (mask as [B, 1, T, S], grouped KV heads, pre-scaled q) checked
+    on the CPU through jax's own XLA implementation of the same function, made to return NaN
+    for queries with nothing to attend to (a kernel convention the path must survive): the
+    prompt's padding tokens are such queries, and the valid outputs match openpi's numerics."""
+    calls = []
+    reference = jax.nn.dot_product_attention
+
+    def emulated(query, key, value, *, mask=None, scale=None, implementation=None, **kwargs):
+        calls.append(implementation)
+        out = reference(query, key, value, mask=mask, scale=scale, implementation="xla", **kwargs)
+        if mask is None:
+            return out
+        attends = jnp.moveaxis(jnp.any(mask, axis=-1), 1, 2)[..., None]  # [B, T, 1, 1]
+        return jnp.where(attends, out, jnp.nan)
+
+    obs = observation(model.config)
+    valid = jnp.arange(obs.tokenized_prompt.shape[1]) < 20
+    obs = Observation(obs.images, obs.image_masks, obs.state, obs.tokenized_prompt, jnp.broadcast_to(valid, obs.tokenized_prompt.shape))
+    expected = outputs(model, obs)
+    monkeypatch.setattr(jax.nn, "dot_product_attention", emulated)
+    fused = outputs(set_attention(nnx.merge(*nnx.split(model)), "cudnn"), obs)
+    assert set(calls) == {"cudnn"} and len(calls) >= 2  # the Gemma and the SigLIP attention
+    image_tokens = len(model.config.image_keys) * model.config.vision.num_patches
+    prefix_valid = np.concatenate([np.ones((2, image_tokens), bool), np.asarray(obs.tokenized_prompt_mask)], axis=1)
+    prefix_out, k, velocity = fused
+    assert np.isfinite(prefix_out).all() and np.isfinite(k).all() and np.isfinite(velocity).all()
+    # f32 summation order only (values up to ~30 at this weight scale).
+    close = dict(rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(prefix_out[prefix_valid], expected[0][prefix_valid], **close)
+    np.testing.assert_allclose(k[:, prefix_valid], expected[1][:, prefix_valid], **close)
+    np.testing.assert_allclose(velocity, expected[2], **close)

@@ -209,10 +209,15 @@ class Attention(nnx.Module):
         if mask.shape != (b, t, k.shape[1]):
             raise ValueError(f"attention mask: expected {(b, t, k.shape[1])}, found {mask.shape}")
         if self.implementation == "cudnn":
-            # encoded: [B, T, N, H]; q is already scaled.
+            # encoded: [B, T, N, H]; q is already scaled. A query with no key to attend to (a
+            # padding token of the prefix) is left to the kernel's convention, which may be NaN;
+            # zeroing it keeps its K/V in the next layer finite, where every valid query masks
+            # them out (openpi's softmax gives it the mean of V instead; no valid output moves).
             encoded = jax.nn.dot_product_attention(
                 q, k, v, mask=mask[:, None], scale=1.0, implementation="cudnn"
             )
+            attends = jnp.any(mask, axis=-1)[:, :, None, None]
+            encoded = jnp.where(attends, encoded, jnp.zeros((), encoded.dtype))
         else:
             q = q.reshape(b, t, self.num_kv_heads, n // self.num_kv_heads, h)
             # logits, probs: [B, K, G, T, S]
