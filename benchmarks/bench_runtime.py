@@ -9,8 +9,9 @@ loop runs --ticks ticks at --control-hz (`ravel_jax.runtime.run_fixed_rate`).
 Designs (DESIGN.md section 4): "threads P" (a context worker thread encodes the newest
 observation while the loop steps, in one call for P = 1 or piece by piece, waiting for each, so
 that a rolling step queues behind one piece at most) and "interleaved P" (the prefill in P
-pieces, one piece plus one rolling step per tick in one jitted call; the tick of the last piece
-steps against the context it finishes; a context every P ticks). --balance measured (the
+pieces, one per tick, dispatched after the tick's rolling step; the tick of the last piece runs
+it and then steps against the context it finishes, in one jitted call; a context every P
+ticks). --balance measured (the
 default) cuts the pieces by unit times measured on the device rather than by FLOPs; the table
 names each split.
 

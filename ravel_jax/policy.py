@@ -27,9 +27,9 @@ from flax import nnx
 
 from ravel_jax.checkpoints.openpi import read_checkpoint
 from ravel_jax.checkpoints.training_record import (
-    TRAINING_RECORD_FILENAME,
     read_training_record,
     reconcile,
+    training_record_path,
 )
 from ravel_jax.errors import CheckpointError, ObservationError
 from ravel_jax.models.pi0 import Pi0, model_from_params
@@ -105,8 +105,10 @@ class Policy:
                     f"noise: expected {(batch, *self._noise_shape)}, found {tuple(noise.shape)}"
                 )
         actions = np.asarray(self._sample(self._params, obs, rng, noise))
-        examples = [raw] if isinstance(raw, Mapping) else raw
-        raw_state = np.stack([np.asarray(example["state"], np.float64) for example in examples])
+        raw_state = None
+        if self.transforms.delta_action_mask is not None:
+            examples = [raw] if isinstance(raw, Mapping) else raw
+            raw_state = np.stack([np.asarray(example["state"], np.float64) for example in examples])
         robot_actions = self.transforms.actions_out(actions, raw_state)
         if isinstance(raw, Mapping):
             robot_actions = robot_actions[0]
@@ -160,7 +162,7 @@ def load_policy(
     if record is not None:
         recorded = reconcile(
             record,
-            f"{checkpoint_dir}/{TRAINING_RECORD_FILENAME}",
+            training_record_path(checkpoint_dir),
             action_horizon=action_horizon,
             max_token_len=max_token_len,
             discrete_state_input=discrete_state_input,
@@ -197,8 +199,8 @@ def load_policy(
     model = model_from_params(config, params)
     if record is not None and len(record.relative_dims or ()) > config.action_dim:
         raise CheckpointError(
-            f"{checkpoint_dir}/{TRAINING_RECORD_FILENAME}: relative_dims has {len(record.relative_dims)} entries "
-            f"but the model's action_dim is {config.action_dim}"
+            f"{training_record_path(checkpoint_dir)}: relative_dims has "
+            f"{len(record.relative_dims)} entries but the model's action_dim is {config.action_dim}"
         )
     return Policy(
         model,
@@ -209,4 +211,3 @@ def load_policy(
         relative_dims=None if record is None else record.relative_dims,
         actions_per_slot=None if record is None else record.actions_per_slot,
     )
-

@@ -52,10 +52,10 @@ import orbax.checkpoint as ocp
 from etils import epath
 from tqdm import tqdm
 
+from ravel_jax.checkpoints.training_record import TrainingRecord, write_training_record
 from ravel_jax.config import GemmaConfig, Pi0Config, SiglipConfig
 from ravel_jax.errors import CheckpointError, CheckpointMismatchError, NormStatsError
 from ravel_jax.models.pi0 import param_shapes
-from ravel_jax.checkpoints.training_record import TrainingRecord, write_training_record
 from ravel_jax.normalize import NORM_STATS_FILENAME, load_norm_stats, save_norm_stats
 
 PARAMS_KEY = "params"

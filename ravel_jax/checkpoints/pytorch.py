@@ -70,10 +70,10 @@ from ravel_jax.config import (
 from ravel_jax.checkpoints import openpi
 from ravel_jax.checkpoints.safetensors_io import SafetensorsReader, SafetensorsWriter
 from ravel_jax.checkpoints.training_record import (
-    TRAINING_RECORD_FILENAME,
     TrainingRecord,
     read_training_record,
     reconcile,
+    training_record_path,
     write_training_record,
 )
 from ravel_jax.errors import CheckpointError, CheckpointMismatchError
@@ -774,12 +774,11 @@ def export_checkpoint(
         raise CheckpointError(f"{ckpt_dir}: no {openpi.PARAMS_KEY}/ directory (not an openpi checkpoint)")
     record = read_training_record(ckpt_dir)
     if record is not None:
-        source = f"{ckpt_dir}/{TRAINING_RECORD_FILENAME}"
         config_fields = {
             **config_fields,
             **reconcile(
                 record,
-                source,
+                training_record_path(ckpt_dir),
                 action_horizon=config_fields.get("action_horizon"),
                 max_token_len=config_fields.get("max_token_len"),
             ),

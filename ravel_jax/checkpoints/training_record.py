@@ -90,7 +90,12 @@ def parse_training_record(record, source: str) -> TrainingRecord:
     return parsed
 
 
-def reconcile(record: TrainingRecord, source: str, **given) -> dict:
+def training_record_path(ckpt_dir) -> pathlib.Path:
+    """Where a checkpoint keeps its record: `<ckpt_dir>/ravel.json`."""
+    return pathlib.Path(ckpt_dir) / TRAINING_RECORD_FILENAME
+
+
+def reconcile(record: TrainingRecord, source, **given) -> dict:
     """{key: the record's value} for each keyword, where `given` (None: not given) agrees with
     the record; a contradiction is an error naming `source` and the key."""
     values = {}
@@ -107,7 +112,7 @@ def reconcile(record: TrainingRecord, source: str, **given) -> dict:
 
 def read_training_record(ckpt_dir) -> TrainingRecord | None:
     """`<ckpt_dir>/ravel.json` parsed, or None where the checkpoint has none (openpi's)."""
-    path = pathlib.Path(ckpt_dir) / TRAINING_RECORD_FILENAME
+    path = training_record_path(ckpt_dir)
     if not path.is_file():
         return None
     try:
@@ -119,6 +124,6 @@ def read_training_record(ckpt_dir) -> TrainingRecord | None:
 
 def write_training_record(ckpt_dir, record: TrainingRecord) -> pathlib.Path:
     """Writes `<ckpt_dir>/ravel.json` (the directory must exist) and returns its path."""
-    path = pathlib.Path(ckpt_dir) / TRAINING_RECORD_FILENAME
+    path = training_record_path(ckpt_dir)
     path.write_text(json.dumps(record.to_json(), indent=2) + "\n")
     return path
