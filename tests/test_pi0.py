@@ -14,10 +14,13 @@ from ravel_jax.observation import Observation
 
 F32_TOL = 1e-4
 BF16_TOL = 5e-2
-# prefix_out (the VLM's final-normed prefill output, not used by sampling) reaches |x| = 4.25,
-# where one bfloat16 step is 0.03125; XLA 0.11 and openpi's XLA 0.5.3 round differently in
-# SigLIP's bf16 blocks, which leaves it two bf16 steps from openpi's array.
-BF16_TOL_PREFIX_OUT = 2 * 0.03125
+# The VLM side of the prefill (prefix_out, the final-normed output, and the KV cache) reaches
+# |x| = 4-5, where one bfloat16 step is 0.03125. XLA 0.11 and openpi's XLA 0.5.3, and XLA's CPU
+# code on different processors (AMD EPYC here, Intel Xeon before), round SigLIP's and Gemma's
+# bf16 blocks differently, which leaves a few elements of each (of 104,448) two bf16 steps from
+# openpi's arrays: measured on this machine, prefix_out 0.0625, kv_cache_v 0.051, kv_cache_k 0.047.
+BF16_TOL_PREFIX = 2 * 0.03125
+PREFIX_KEYS = ("prefix_out", "kv_cache_k", "kv_cache_v")
 
 
 def fixture_observation(reference, config) -> Observation:
@@ -106,7 +109,7 @@ def test_float32_matches_openpi(outputs_f32, reference, key):
 
 @pytest.mark.parametrize("key", KEYS)
 def test_bfloat16_matches_openpi(outputs_bf16, reference, key):
-    tol = BF16_TOL_PREFIX_OUT if key == "prefix_out" else BF16_TOL
+    tol = BF16_TOL_PREFIX if key in PREFIX_KEYS else BF16_TOL
     np.testing.assert_allclose(outputs_bf16[key], reference[key], rtol=0, atol=tol)
 
 
