@@ -6,6 +6,8 @@ So400m/14), 3 cameras, 200 text tokens, K = 10 slots of h = 1, 32-dim actions, b
 Timed (host clock around each call, `block_until_ready`, after warm-up):
   encode_context          the VLM prefill: 3 SigLIP passes + Gemma-2B over the prefix
   rolling_step            one offset-conditioned action-expert pass over the K-slot buffer
+  rolling_step_table      the same pass reading the adaRMS modulations from a ModulationTable
+                          (offsets p = 0..1000) instead of their 116.5 M weights
   denoise_10              10 full-chunk Euler steps against a cached prefix (no prefill)
   sync_full_10            the baseline: prefill + 10 full-chunk steps, one call
   sync_rolling_10         the paper's synchronous protocol: prefill + 10 rolling updates, one call
@@ -167,10 +169,18 @@ def main(argv=None) -> None:
     context = jax.block_until_ready(policy.encode_context(params, obs))
     prefix_tokens, prefix_mask, _ = jax.block_until_ready(embed_prefix(params, obs))
     holder = {"state": policy.init_state(jax.random.key(2), 1)}
+    table = jax.block_until_ready(policy.modulation_table(params, 0.0, 1000))
+    p = jnp.array([3], jnp.int32)
 
     def step():
         actions, holder["state"] = policy.rolling_step(
             params, holder["state"], context, delta, obs.state
+        )
+        actions.block_until_ready()
+
+    def step_table():
+        actions, holder["state"] = policy.rolling_step_table(
+            params, table, holder["state"], context, p, obs.state
         )
         actions.block_until_ready()
 
@@ -200,6 +210,10 @@ def main(argv=None) -> None:
         "rolling_step": lambda: (
             timed(step, args.repeats),
             cost(policy.rolling_step, params, holder["state"], context, delta, obs.state),
+        ),
+        "rolling_step_table": lambda: (
+            timed(step_table, args.repeats),
+            cost(policy.rolling_step_table, params, table, holder["state"], context, p, obs.state),
         ),
         "denoise_10": lambda: (
             timed(lambda: block(denoise_10(params, context, obs.state, noise)), args.prefill_repeats),

@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from ravel_jax.models.gemma import Modulation
 from ravel_jax.models.serving import set_attention, to_serving_layout
 from ravel_jax.models.pi0 import Pi0, PrefixContext
 
@@ -125,6 +126,95 @@ def init_rolling_state(
     )
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ModulationTable:
+    """pi0.5's adaRMS modulations of the action expert, precomputed for rolling inference.
+
+    A rolling step's modulations are one Dense (116.5 M parameters at pi0.5 size, 233 MB in
+    bf16: a quarter of what the step reads) of cond = c(t) + o(delta), the flow-time and offset
+    embeddings. The Dense is linear, so it splits into a part per slot time and a part per
+    offset, and a buffer meets only a few of each: its slots hold the times t_k = k / K
+    (`RollingConfig.steady_times`; a cold buffer's t = 1 is t_K), and the runtime's offsets are
+    delta = p / K + delta0 for whole control steps p. A step then gathers K + 1 rows of this
+    table instead of reading the weights (../shared/reference/latency-anchors.md, 3.7).
+
+    by_time: rows [K]: Dense(c(t_k)) with the Dense biases, row k - 1 for t_k.
+    by_offset: rows [P + 1]: Dense(o(p / K + delta0)) without biases, row p for p = 0..P; None
+      for a model without offset conditioning.
+    Each is a `Modulation` in float32 (layer fields [L, rows, 3E], final [rows, 3E]).
+    """
+
+    by_time: Modulation
+    by_offset: Modulation | None
+
+    @property
+    def max_offset(self) -> int | None:
+        """P, the largest whole-step offset p the table holds (None without offsets)."""
+        return None if self.by_offset is None else self.by_offset.final.shape[0] - 1
+
+
+def build_modulation_table(
+    model: Pi0, config: RollingConfig, delta0=0.0, max_offset: int | None = None
+) -> ModulationTable:
+    """The ModulationTable of `model` (pi0.5) for `config`'s slot times and offsets p = 0..max_offset
+    at bias delta0 (max_offset must be given exactly when the model has offset conditioning)."""
+    model_config = model.config
+    if not model_config.pi05:
+        raise ValueError("a modulation table needs pi0.5 (adaRMS); this model is pi0")
+    if model_config.offset_conditioning != (max_offset is not None):
+        raise ValueError(
+            "max_offset is needed exactly when the model has offset conditioning "
+            f"(offset_conditioning={model_config.offset_conditioning}, max_offset={max_offset})"
+        )
+    times = jnp.asarray(config.steady_times())
+    by_time = model.expert_modulation(model.time_conditioning(times))
+    by_offset = None
+    if max_offset is not None:
+        if max_offset < 0:
+            raise ValueError(f"max_offset must be >= 0, got {max_offset}")
+        deltas = temporal_offset(jnp.arange(max_offset + 1), config.num_slots, delta0)
+        by_offset = model.expert_modulation(model.offset_embedding(deltas), bias=False)
+    return ModulationTable(by_time, by_offset)
+
+
+def gather_modulation(
+    table: ModulationTable, config: RollingConfig, time: Array, p: Array | None, dtype
+) -> Modulation:
+    """The modulations of one rolling update, leading axes [B, K * h], in `dtype`.
+
+    time: [B, K] the slots' current flow times; p: [B] int whole-step offsets (None without
+    offsets). A time off the slot grid k / K, or a p outside 0..P, has no row: its modulation
+    is NaN (and so are the actions it yields), never a neighbouring row's.
+    """
+    k = config.num_slots
+    scaled = time * k
+    level = jnp.round(scaled).astype(jnp.int32) - 1
+    on_grid = (jnp.abs(scaled - jnp.round(scaled)) <= 1e-4) & (level >= 0)
+    # An index past the end is filled with NaN (a negative one would wrap).
+    level = jnp.repeat(jnp.where(on_grid, level, k), config.actions_per_slot, axis=1)
+
+    def rows(part, index, axis):
+        return jnp.take(part, index, axis=axis, mode="fill", fill_value=jnp.nan)
+
+    by_time = table.by_time
+    pre_attention = rows(by_time.pre_attention, level, 1)
+    pre_ffw = rows(by_time.pre_ffw, level, 1)
+    final = rows(by_time.final, level, 0)
+    if table.by_offset is not None:
+        if p is None:
+            raise ValueError("this table has offset rows: give the whole-step offset p")
+        p = jnp.asarray(p, jnp.int32)
+        p = jnp.where(p >= 0, p, table.max_offset + 1)
+        by_offset = table.by_offset
+        pre_attention = pre_attention + rows(by_offset.pre_attention, p, 1)[:, :, None]
+        pre_ffw = pre_ffw + rows(by_offset.pre_ffw, p, 1)[:, :, None]
+        final = final + rows(by_offset.final, p, 0)[:, None]
+    elif p is not None:
+        raise ValueError("an offset p was given, but the table (and model) has no offset rows")
+    return Modulation(pre_attention.astype(dtype), pre_ffw.astype(dtype), final.astype(dtype))
+
+
 def relative_mask(relative_dims: tuple[bool, ...] | None, action_dim: int) -> Array:
     """[A] float32, 1 on relative dims (padded with 0 up to action_dim)."""
     dims = relative_dims or ()
@@ -147,23 +237,30 @@ def rolling_update(
     robot_state: Array,
     delta: Array | None,
     fop_obs: Any = None,
+    table: ModulationTable | None = None,
 ) -> tuple[Array, RollingState]:
     """One rolling update: returns (released actions [B, h, A], the next state).
 
     robot_state: [B, A] the newest normalised state (pi0's state token; relative dims).
-    delta: [B] temporal offset (`temporal_offset`), or None for a model without offset encoder.
+    delta: [B] temporal offset (`temporal_offset`), or None for a model without offset encoder;
+      with a `table`, the whole-step offset p [B] int32 instead (None without offset rows).
+    table: the model's ModulationTable, read instead of the adaRMS weights.
     The released actions are absolute and normalised (relative dims: plus robot_state).
     """
     batch, k, h, a = state.x.shape
     # Strong float32, so a weakly typed input (jnp.full(..., 0.5)) cannot change the state's
     # types and retrace the next call.
     robot_state = jax.lax.convert_element_type(robot_state, jnp.float32)
-    if delta is not None:
+    kwargs = {} if fop_obs is None else {"fop_obs": fop_obs}
+    if table is not None:
+        dtype = jnp.dtype(model.config.dtype)
+        kwargs["modulation"] = gather_modulation(table, config, state.time, delta, dtype)
+        delta = None
+    elif delta is not None:
         delta = jax.lax.convert_element_type(delta, jnp.float32)
     mask = relative_mask(config.relative_dims, a)
     x = rebase(state.x, state.time, mask, state.ref_state, robot_state)
     token_time = jnp.repeat(state.time, h, axis=1)
-    kwargs = {} if fop_obs is None else {"fop_obs": fop_obs}
     v = model.velocity(context, robot_state, x.reshape(batch, k * h, a), token_time, delta, **kwargs)
     target = jnp.broadcast_to(jnp.asarray(config.slot_targets()), (batch, k))
     x = x + (target - state.time)[:, :, None, None] * v.reshape(batch, k, h, a)
@@ -204,9 +301,15 @@ class RollingPolicy:
           -> (actions [B, h, A], new_state)
       synchronous_chunk(params, state, obs, delta0=0.0) -> (actions [B, K, h, A], new_state)
       full_denoise_chunk(params, obs, noise) -> actions [B, H, A]
+      modulation_table(params, delta0, max_offset) -> ModulationTable          (pi0.5)
+      rolling_step_table(params, table, state, context, p, robot_state, fop_obs=None)
+          -> (actions [B, h, A], new_state)
 
     `delta` is [B] float32 (`temporal_offset`) for a model with offset conditioning and must be
-    None for one without.
+    None for one without. `rolling_step_table` is `rolling_step` reading the adaRMS modulations
+    from a `ModulationTable` (built once per delta0; max_offset is static) instead of their
+    weights, with the offset as whole control steps p [B] int32 (delta = p / K + delta0), or
+    None for a model without offset conditioning.
     """
 
     def __init__(
@@ -273,8 +376,19 @@ class RollingPolicy:
             state = jax.lax.convert_element_type(obs.state, jnp.float32)
             return to_absolute(config.relative_dims, actions, state)
 
+        def modulation_table(params, delta0, max_offset):
+            return build_modulation_table(
+                merge(params), config, delta0, max_offset if uses_offset else None
+            )
+
+        def rolling_step_table(params, table, state, context, p, robot_state, fop_obs=None):
+            model = merge(params)
+            return rolling_update(model, config, state, context, robot_state, p, fop_obs, table)
+
         self.encode_context = jax.jit(encode_context)
         self.rolling_step = jax.jit(rolling_step, donate_argnums=1)
+        self.modulation_table = jax.jit(modulation_table, static_argnums=2)
+        self.rolling_step_table = jax.jit(rolling_step_table, donate_argnums=2)
         self.synchronous_chunk = jax.jit(synchronous_chunk, donate_argnums=1)
         self.full_denoise_chunk = jax.jit(full_denoise_chunk)
 

@@ -1,5 +1,6 @@
 """The rolling buffer: cold start, steady state, Euler equivalence, offsets, relative mode, tracing."""
 
+import dataclasses
 import types
 
 import jax
@@ -259,3 +260,88 @@ def test_rolling_step_reads_the_current_observation_through_fop():
     assert policy.rolling_step._cache_size() == 1
     with pytest.raises(ObservationError):
         policy.rolling_step(policy.params, policy.init_state(jax.random.key(0), 1), context, delta, robot_state)
+
+
+def scaled_random_model(config, scale=0.05):
+    """`config`'s model with every parameter random (adaRMS and the offset encoder are
+    zero-initialised and would hide a misplaced table row)."""
+    graphdef, state = nnx.split(config.create(nnx.Rngs(11)))
+    leaves, treedef = jax.tree.flatten(state)
+    keys = jax.random.split(jax.random.key(12), len(leaves))
+    leaves = [scale * jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)]
+    return nnx.merge(graphdef, jax.tree.unflatten(treedef, leaves))
+
+
+@pytest.mark.parametrize("layout", ["stacked", "serving"])
+def test_modulation_table_step_equals_the_dense_step(layout):
+    """From a cold start through steady state, with changing offsets and contexts, the table
+    step releases the dense step's actions (f32: the Dense split into its time and offset
+    parts sums in another order) and traces once."""
+    config = fixture_config(dtype="float32", offset_conditioning=True)
+    policy = RollingPolicy(scaled_random_model(config), RollingConfig(5, 2), layout)
+    contexts = [policy.encode_context(policy.params, random_observation(config, s)) for s in range(2)]
+    table = policy.modulation_table(policy.params, 0.1, 8)
+    assert table.max_offset == 8
+    assert table.by_time.pre_attention.shape == (config.expert.depth, 5, 3 * config.expert.width)
+    dense = policy.init_state(jax.random.key(0), 1)
+    tabled = policy.init_state(jax.random.key(0), 1)
+    for step in range(12):
+        p, context = step % 9, contexts[(step // 4) % 2]
+        robot_state = jnp.full((1, config.action_dim), 0.02 * step)
+        a, dense = policy.rolling_step(policy.params, dense, context, temporal_offset(jnp.array([p]), 5, 0.1), robot_state)
+        b, tabled = policy.rolling_step_table(policy.params, table, tabled, context, jnp.array([p], jnp.int32), robot_state)
+        assert float(jnp.max(jnp.abs(a))) > 0.5
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=2e-5)
+    np.testing.assert_allclose(np.asarray(tabled.x), np.asarray(dense.x), rtol=0, atol=2e-5)
+    assert policy.rolling_step_table._cache_size() == 1
+    # Another delta0 is another table, not a retrace; its rows are the offsets it names.
+    other = policy.modulation_table(policy.params, 0.3, 8)
+    assert policy.modulation_table._cache_size() == 1
+    np.testing.assert_allclose(
+        np.asarray(other.by_offset.final[0]), np.asarray(table.by_offset.final[1]), rtol=0, atol=1e-6
+    )
+
+
+def test_modulation_table_without_offsets_and_its_nan_for_what_it_lacks(models):
+    config = fixture_config(dtype="float32")
+    policy = RollingPolicy(scaled_random_model(config), RollingConfig(5, 2))
+    context = policy.encode_context(policy.params, random_observation(config, 3))
+    table = policy.modulation_table(policy.params, 0.0, 8)
+    assert table.by_offset is None and table.max_offset is None
+    robot_state = jnp.zeros((1, config.action_dim))
+    a, _ = policy.rolling_step(policy.params, policy.init_state(jax.random.key(1), 1), context, None, robot_state)
+    b, state = policy.rolling_step_table(policy.params, table, policy.init_state(jax.random.key(1), 1), context, None, robot_state)
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=2e-5)
+    # A slot time off the grid k / K has no row: NaN, not a neighbour's row.
+    off_grid = dataclasses.replace(state, time=state.time.at[0, 1].set(0.45))
+    c, _ = policy.rolling_step_table(policy.params, table, off_grid, context, None, robot_state)
+    assert np.isnan(np.asarray(c)).all()
+    with pytest.raises(ValueError, match="no offset rows"):
+        policy.rolling_step_table(policy.params, table, state, context, jnp.array([1]), robot_state)
+
+
+def test_modulation_table_offsets_outside_its_rows_give_nan():
+    config = fixture_config(dtype="float32", offset_conditioning=True)
+    policy = RollingPolicy(scaled_random_model(config), RollingConfig(5, 2))
+    context = policy.encode_context(policy.params, random_observation(config, 3))
+    table = policy.modulation_table(policy.params, 0.0, 4)
+    robot_state = jnp.zeros((1, config.action_dim))
+    for p, finite in ((4, True), (5, False), (-1, False)):
+        state = policy.init_state(jax.random.key(1), 1)
+        actions, _ = policy.rolling_step_table(policy.params, table, state, context, jnp.array([p], jnp.int32), robot_state)
+        assert np.isfinite(np.asarray(actions)).all() == finite, p
+    with pytest.raises(ValueError, match="give the whole-step offset p"):
+        policy.rolling_step_table(policy.params, table, policy.init_state(jax.random.key(1), 1), context, None, robot_state)
+
+
+def test_modulation_table_needs_pi05_and_max_offset_with_offsets(models):
+    from ravel_jax.rolling import build_modulation_table
+
+    pi0 = fixture_config(dtype="float32", pi05=False).create(nnx.Rngs(0))
+    with pytest.raises(ValueError, match="needs pi0.5"):
+        build_modulation_table(pi0, RollingConfig(5, 2))
+    base, with_offset = models
+    with pytest.raises(ValueError, match="max_offset is needed exactly when"):
+        build_modulation_table(with_offset, RollingConfig(5, 2))
+    with pytest.raises(ValueError, match="max_offset is needed exactly when"):
+        build_modulation_table(base, RollingConfig(5, 2), max_offset=3)

@@ -43,6 +43,16 @@ class KVCache(NamedTuple):
     v: Array
 
 
+class Modulation(NamedTuple):
+    """One expert's adaRMS modulations (scale, shift, gate concatenated, 3D wide): its layers'
+    pre_attention and pre_ffw [L, *lead, 3D] and its final norm's final [*lead, 3D], where lead
+    is the conditioning's leading axes ([B], [B, T], or the rows of a precomputed table)."""
+
+    pre_attention: Array
+    pre_ffw: Array
+    final: Array
+
+
 def rms_normalize(x: Array) -> Array:
     """x / sqrt(mean(x^2) + eps), computed in float32; returns float32."""
     var = jnp.mean(jnp.square(x.astype(jnp.float32)), axis=-1, keepdims=True)
@@ -55,7 +65,7 @@ class RMSNorm(nnx.Module):
     def __init__(self, width: int, stack: tuple[int, ...] = ()):
         self.scale = nnx.Param(zeros((*stack, width)))
 
-    def modulation(self, cond: Array | None, dtype) -> None:
+    def modulation(self, cond: Array | None, dtype, *, bias: bool = True) -> None:
         if cond is not None:
             raise ValueError("RMSNorm takes no conditioning; this expert was built without adaRMS")
         return None
@@ -79,21 +89,28 @@ class AdaRMSNorm(nnx.Module):
     def __init__(self, width: int, cond_width: int, *, rngs: nnx.Rngs, stack: tuple[int, ...] = ()):
         self.Dense_0 = Dense(cond_width, 3 * width, rngs=rngs, stack=stack, zero_init=True)
 
-    def modulation(self, cond: Array | None, dtype) -> Array:
-        """Dense_0(cond) in `dtype`: [*stack, *cond.shape[:-1], 3D] (all layers of a stack at once)."""
+    def modulation(self, cond: Array | None, dtype, *, bias: bool = True) -> Array:
+        """Dense_0(cond) in `dtype`: [*stack, *cond.shape[:-1], 3D] (all layers of a stack at once).
+
+        bias=False leaves out Dense_0's bias: the Dense is then linear in cond, which is what
+        lets a precomputed table hold the time and offset parts apart
+        (`ravel_jax.rolling.ModulationTable`)."""
         if cond is None:
             raise ValueError("adaRMS needs a conditioning vector (the flow-time embedding)")
-        if self.Dense_0.kernel.ndim == 2:
-            return self.Dense_0(cond, dtype=dtype)
         kernel = self.Dense_0.kernel[...].astype(dtype)
-        bias = self.Dense_0.bias[...].astype(dtype)
         cond = cond.astype(dtype)
-        # Stacked [L, C, 3D]: a GEMM batched over layers reads the stack in place.
-        depth, width = kernel.shape[0], cond.shape[-1]
-        rows = jnp.broadcast_to(cond.reshape(1, -1, width), (depth, cond.size // width, width))
-        out = jax.lax.dot_general(rows, kernel, (((2,), (1,)), ((0,), (0,))))
-        out = out + bias[:, None, :]
-        return out.reshape(depth, *cond.shape[:-1], kernel.shape[-1])
+        if kernel.ndim == 2:
+            out = jnp.dot(cond, kernel)
+        else:
+            # Stacked [L, C, 3D]: a GEMM batched over layers reads the stack in place.
+            depth, width = kernel.shape[0], cond.shape[-1]
+            rows = jnp.broadcast_to(cond.reshape(1, -1, width), (depth, cond.size // width, width))
+            out = jax.lax.dot_general(rows, kernel, (((2,), (1,)), ((0,), (0,))))
+            out = out.reshape(depth, *cond.shape[:-1], kernel.shape[-1])
+        if not bias:
+            return out
+        b = self.Dense_0.bias[...].astype(dtype)
+        return out + b.reshape(b.shape[:-1] + (1,) * (cond.ndim - 1) + b.shape[-1:])
 
     def __call__(self, x: Array, modulation: Array | None) -> tuple[Array, Array]:
         """x [B, T, D], modulation [B, 3D] or [B, T, 3D] (one layer's) -> (y, gate)."""
@@ -282,23 +299,11 @@ class Layers(nnx.Module):
     def _part(self, name: str, i: int):
         return getattr(self, name if i == 0 else f"{name}_{i}")
 
-    def modulations(self, conds, dtype) -> list[tuple[Array, Array] | None]:
-        """Per expert, the adaRMS modulations of every layer, (pre-attention, pre-ffw), each
-        [L, B, (T,) 3D]; None where the expert has no conditioning. `conds`: per expert or None."""
-        out = []
-        for i, cond in enumerate(conds):
-            if cond is None:
-                out.append(None)
-                continue
-            norms = self._part("pre_attention_norm", i), self._part("pre_ffw_norm", i)
-            out.append(tuple(norm.modulation(cond, dtype) for norm in norms))
-        return out
-
     def __call__(self, xs, positions, mask, modulations, cache: KVCache | None):
         """One layer (called on a slice by `scan_layers`). Returns (new xs, this layer's k, v).
 
         modulations: per expert, this layer's (pre-attention, pre-ffw) adaRMS modulation
-        (`Layers.modulations` sliced at the layer) or None.
+        (the `Modulation` layer fields sliced at the layer) or None.
         """
         normed, gates = [], []
         for i, x in enumerate(xs):
@@ -371,6 +376,7 @@ class Gemma(nnx.Module):
         conds: Sequence[Array | None] | None = None,
         cache: KVCache | None = None,
         *,
+        modulations: Sequence[Modulation | None] | None = None,
         remat: bool = False,
         adapters: Sequence[tuple[int, Callable[[Array], Array]]] = (),
     ) -> tuple[list[Array | None], KVCache]:
@@ -381,6 +387,9 @@ class Gemma(nnx.Module):
           positions: [B, T] RoPE positions of the concatenated tokens (T = sum T_i).
           mask: [B, T, S] which keys each query may attend; S = cache length + T.
           conds: per expert, the adaRMS conditioning [B, C] or [B, T_i, C], or None.
+          modulations: per expert, its adaRMS modulations already computed (`Gemma.modulation`,
+            or rows of a precomputed table), leading axes [B] or [B, T_i]; None where `conds`
+            gives the conditioning instead.
           cache: the prefix KVCache to attend to, or None.
           adapters: (l, f) pairs, l increasing: after layer l, the action expert's (expert 1)
             stream becomes f(stream) [B, T_1, D_1] (RAVEL's FOP adapters). The layers then run
@@ -390,19 +399,26 @@ class Gemma(nnx.Module):
           (outputs, kv): final-normed outputs per expert (None where absent) and the KVCache of
           this call's own tokens, [L, B, T, K, H].
         """
-        conds = list(conds) if conds is not None else [None] * len(xs)
         xs = [None if x is None else x.astype(self.dtype) for x in xs]
-        # Every layer's adaRMS modulation up front, one batched GEMM per norm; [L, ...] slices
-        # travel with the cache as per-layer scan inputs.
-        modulations = self.layers.modulations(
-            [None if x is None else c for x, c in zip(xs, conds)], self.dtype
-        )
+        modulations = list(modulations) if modulations is not None else [None] * len(xs)
+        conds = list(conds) if conds is not None else [None] * len(xs)
+        for i, (x, cond, modulation) in enumerate(zip(xs, conds, modulations)):
+            if cond is not None and modulation is not None:
+                raise ValueError(f"expert {i}: give its conditioning or its modulation, not both")
+            if x is not None and modulation is None and cond is not None:
+                # Every layer's modulation up front, one batched GEMM per norm.
+                modulations[i] = self.modulation(i, cond)
+        # The per-layer slices travel with the cache as scan inputs.
+        layer_modulations = [
+            None if x is None or m is None else (m.pre_attention, m.pre_ffw)
+            for x, m in zip(xs, modulations)
+        ]
 
         def body(layer, carry, per_layer):
             layer_cache, layer_modulations = per_layer
             return layer(carry, positions, mask, layer_modulations, layer_cache)
 
-        per_layer = (cache, modulations)
+        per_layer = (cache, layer_modulations)
         if adapters:
             xs, kv = self._scan_with_adapters(body, xs, per_layer, adapters, remat)
         else:
@@ -413,8 +429,21 @@ class Gemma(nnx.Module):
                 outs.append(None)
                 continue
             norm = getattr(self, "final_norm" if i == 0 else f"final_norm_{i}")
-            outs.append(norm(x, norm.modulation(conds[i], self.dtype))[0])
+            outs.append(norm(x, None if modulations[i] is None else modulations[i].final)[0])
         return outs, kv
+
+    def modulation(self, i: int, cond: Array, dtype=None, *, bias: bool = True) -> Modulation:
+        """Expert i's adaRMS modulations for conditioning cond [*lead, C], in `dtype` (default:
+        the activation dtype); bias=False leaves out the Dense biases (see
+        `AdaRMSNorm.modulation`)."""
+        dtype = dtype or self.dtype
+        suffix = "" if i == 0 else f"_{i}"
+        norms = [
+            getattr(self.layers, f"pre_attention_norm{suffix}"),
+            getattr(self.layers, f"pre_ffw_norm{suffix}"),
+            getattr(self, f"final_norm{suffix}"),
+        ]
+        return Modulation(*(norm.modulation(cond, dtype, bias=bias) for norm in norms))
 
     def _scan_with_adapters(self, body, xs, per_layer, adapters, remat):
         """The layer scan cut after every adapter layer, the adapter applied to expert 1 there."""

@@ -29,7 +29,7 @@ from ravel_jax import flow
 from ravel_jax.config import Pi0Config
 from ravel_jax.errors import ObservationError
 from ravel_jax.models.fop import FastObservationPathway, FopObservation
-from ravel_jax.models.gemma import Gemma, KVCache
+from ravel_jax.models.gemma import Gemma, KVCache, Modulation
 from ravel_jax.models.linear import Dense
 from ravel_jax.models.siglip import Siglip
 
@@ -138,6 +138,16 @@ class Pi0(nnx.Module):
         emb = flow.posemb_sincos(offset, self.config.expert.width)
         return self.offset_mlp_out(jax.nn.swish(self.offset_mlp_in(emb)))
 
+    def time_conditioning(self, time: Array) -> Array:
+        """pi0.5's adaRMS conditioning of flow time: swish(time_mlp_out(swish(time_mlp_in(
+        posemb(t))))), time [...] -> [..., E]. The offset embedding adds to it."""
+        time_emb = flow.posemb_sincos(time, self.config.expert.width)
+        return jax.nn.swish(self.time_mlp_out(jax.nn.swish(self.time_mlp_in(time_emb))))
+
+    def expert_modulation(self, cond: Array, dtype=jnp.float32, *, bias: bool = True) -> Modulation:
+        """The action expert's adaRMS modulations of conditioning cond [*lead, E] (pi0.5)."""
+        return self.PaliGemma.llm.modulation(1, cond, dtype, bias=bias)
+
     def embed_suffix(
         self, state: Array | None, x_t: Array, time: Array, offset: Array | None = None
     ) -> tuple[Array, Array, Array, Array | None]:
@@ -159,16 +169,16 @@ class Pi0(nnx.Module):
         batch, horizon = x_t.shape[:2]
         if offset is not None and not config.offset_conditioning:
             raise ValueError("an offset was given, but the model has no offset encoder")
-        time_emb = flow.posemb_sincos(time, config.expert.width)
         action_tokens = self.action_in_proj(x_t)
         if config.pi05:
-            cond = jax.nn.swish(self.time_mlp_out(jax.nn.swish(self.time_mlp_in(time_emb))))
+            cond = self.time_conditioning(time)
             if offset is not None:
                 offset_emb = self.offset_embedding(offset)
                 cond = cond + (offset_emb[:, None, :] if offset_emb.ndim < cond.ndim else offset_emb)
             tokens = action_tokens
             ar_mask = jnp.arange(horizon) == 0
         else:
+            time_emb = flow.posemb_sincos(time, config.expert.width)
             if time_emb.ndim == 2:
                 time_emb = jnp.broadcast_to(time_emb[:, None, :], (batch, horizon, time_emb.shape[-1]))
             hidden = self.action_time_mlp_in(jnp.concatenate([action_tokens, time_emb], axis=-1))
@@ -206,13 +216,24 @@ class Pi0(nnx.Module):
         time: Array,
         offset: Array | None = None,
         fop_obs: FopObservation | None = None,
+        modulation: Modulation | None = None,
     ) -> Array:
         """One action-expert pass against a cached prefix: v_t [B, H, A] (openpi's clock).
 
         `state` [B, A] is read only for pi0's state token (pi0.5 may take None). `fop_obs`: the
         current observation (images [B, h, w, 3], state [B, A]); required with FOP, else None.
+        `modulation`: pi0.5's adaRMS modulations of this pass, leading axes [B, H], already
+        computed (`ravel_jax.rolling.ModulationTable`); they then stand for `time` and `offset`,
+        which must be None.
         """
+        if modulation is not None:
+            if not self.config.pi05:
+                raise ValueError("a precomputed modulation needs pi0.5 (adaRMS); this is pi0")
+            if offset is not None:
+                raise ValueError("give the offset through the modulation, not both")
         tokens, suffix_mask, suffix_ar, cond = self.embed_suffix(state, x_t, time, offset)
+        if modulation is not None:
+            cond = None
         prefix_mask = context.prefix_mask
         batch, t = suffix_mask.shape
         prefix_part = jnp.broadcast_to(prefix_mask[:, None, :], (batch, t, prefix_mask.shape[1]))
@@ -228,6 +249,7 @@ class Pi0(nnx.Module):
             mask,
             conds=[None, cond],
             cache=context.kv_cache,
+            modulations=[None, modulation],
             adapters=self.fop_adapters(fop_obs),
         )
         return self.action_out_proj(suffix_out[:, -x_t.shape[1] :])
