@@ -92,6 +92,10 @@ def main(argv=None) -> None:
         "--balance", choices=["flops", "measured"], default="measured",
         help="how the prefill is cut into pieces (measured: unit times on this device)",
     )
+    parser.add_argument(
+        "--modulation", choices=["dense", "table"], default="dense",
+        help="adaRMS modulations from their weights or from a precomputed table",
+    )
     parser.add_argument("--results", help="Markdown file to append the table to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     args = parser.parse_args(argv)
@@ -106,7 +110,8 @@ def main(argv=None) -> None:
     rows = []
     for design, pieces in designs:
         kernels = RuntimeKernels(
-            model, rolling_config, pieces, args.layout, args.attention, args.balance
+            model, rolling_config, pieces, args.layout, args.attention, args.balance,
+            args.modulation,
         )
         config = RuntimeConfig(control_hz=args.control_hz, max_offset=args.max_offset, design=design)
         run_design(kernels, config, frames, args.warmup, args.camera_hz)
@@ -123,7 +128,7 @@ def main(argv=None) -> None:
     size = "fixture size (smoke run)" if args.small else "pi0.5 size, bf16"
     header = (
         f"\n### Async runtime, threads vs interleaved, {size}, {args.layout} layout, "
-        f"{args.attention} attention, pieces cut by {args.balance} cost\n\n"
+        f"{args.attention} attention, {args.modulation} modulation, pieces cut by {args.balance} cost\n\n"
         f"{card}, {date}, commit {commit}; {args.ticks} ticks at {args.control_hz:g} Hz, camera "
         f"{args.camera_hz:g} Hz, batch 1, 3 cameras, {model_config.max_token_len} text tokens, "
         f"K={rolling_config.num_slots}, h={rolling_config.actions_per_slot}, jax {jax.__version__}. "

@@ -38,6 +38,11 @@ def main(argv=None) -> None:
         help="rolling: cut the prefill pieces by FLOPs or by unit times measured at start-up",
     )
     parser.add_argument(
+        "--modulation", choices=["dense", "table"], default="dense",
+        help="rolling: read the adaRMS modulations from their weights (dense) or from a table "
+        "precomputed per slot time and offset (pi0.5 only)",
+    )
+    parser.add_argument(
         "--actions-per-slot", type=int,
         help="rolling: h (default: the checkpoint's ravel.json, else 1)",
     )
@@ -72,6 +77,7 @@ def main(argv=None) -> None:
         layout=args.layout,
         attention=args.attention,
         balance=args.balance,
+        modulation=args.modulation,
         host=args.host,
         port=args.port,
         max_request_bytes=int(args.max_request_mb * 1024 * 1024),

@@ -24,3 +24,21 @@ def fixture_dir() -> pathlib.Path:
 def reference(fixture_dir) -> dict[str, np.ndarray]:
     with np.load(fixture_dir / "reference.npz") as data:
         return {key: data[key] for key in data.files}
+
+
+@pytest.fixture(scope="session")
+def random_model():
+    """random_model(config, scale=0.05): `config`'s model with every parameter random, the
+    zero-initialised ones (adaRMS, the offset encoder, FOP gates) too, so that a misplaced row,
+    column or modulation shows in the outputs."""
+    import jax
+    from flax import nnx
+
+    def build(config, scale: float = 0.05):
+        graphdef, state = nnx.split(config.create(nnx.Rngs(11)))
+        leaves, treedef = jax.tree.flatten(state)
+        keys = jax.random.split(jax.random.key(12), len(leaves))
+        leaves = [scale * jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)]
+        return nnx.merge(graphdef, jax.tree.unflatten(treedef, leaves))
+
+    return build

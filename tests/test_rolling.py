@@ -262,23 +262,13 @@ def test_rolling_step_reads_the_current_observation_through_fop():
         policy.rolling_step(policy.params, policy.init_state(jax.random.key(0), 1), context, delta, robot_state)
 
 
-def scaled_random_model(config, scale=0.05):
-    """`config`'s model with every parameter random (adaRMS and the offset encoder are
-    zero-initialised and would hide a misplaced table row)."""
-    graphdef, state = nnx.split(config.create(nnx.Rngs(11)))
-    leaves, treedef = jax.tree.flatten(state)
-    keys = jax.random.split(jax.random.key(12), len(leaves))
-    leaves = [scale * jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)]
-    return nnx.merge(graphdef, jax.tree.unflatten(treedef, leaves))
-
-
 @pytest.mark.parametrize("layout", ["stacked", "serving"])
-def test_modulation_table_step_equals_the_dense_step(layout):
+def test_modulation_table_step_equals_the_dense_step(layout, random_model):
     """From a cold start through steady state, with changing offsets and contexts, the table
     step releases the dense step's actions (f32: the Dense split into its time and offset
     parts sums in another order) and traces once."""
     config = fixture_config(dtype="float32", offset_conditioning=True)
-    policy = RollingPolicy(scaled_random_model(config), RollingConfig(5, 2), layout)
+    policy = RollingPolicy(random_model(config), RollingConfig(5, 2), layout)
     contexts = [policy.encode_context(policy.params, random_observation(config, s)) for s in range(2)]
     table = policy.modulation_table(policy.params, 0.1, 8)
     assert table.max_offset == 8
@@ -302,9 +292,9 @@ def test_modulation_table_step_equals_the_dense_step(layout):
     )
 
 
-def test_modulation_table_without_offsets_and_its_nan_for_what_it_lacks(models):
+def test_modulation_table_without_offsets_and_its_nan_for_what_it_lacks(random_model):
     config = fixture_config(dtype="float32")
-    policy = RollingPolicy(scaled_random_model(config), RollingConfig(5, 2))
+    policy = RollingPolicy(random_model(config), RollingConfig(5, 2))
     context = policy.encode_context(policy.params, random_observation(config, 3))
     table = policy.modulation_table(policy.params, 0.0, 8)
     assert table.by_offset is None and table.max_offset is None
@@ -320,9 +310,9 @@ def test_modulation_table_without_offsets_and_its_nan_for_what_it_lacks(models):
         policy.rolling_step_table(policy.params, table, state, context, jnp.array([1]), robot_state)
 
 
-def test_modulation_table_offsets_outside_its_rows_give_nan():
+def test_modulation_table_offsets_outside_its_rows_give_nan(random_model):
     config = fixture_config(dtype="float32", offset_conditioning=True)
-    policy = RollingPolicy(scaled_random_model(config), RollingConfig(5, 2))
+    policy = RollingPolicy(random_model(config), RollingConfig(5, 2))
     context = policy.encode_context(policy.params, random_observation(config, 3))
     table = policy.modulation_table(policy.params, 0.0, 4)
     robot_state = jnp.zeros((1, config.action_dim))

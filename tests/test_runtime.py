@@ -416,3 +416,48 @@ def test_timing_summary_percentiles():
     assert summary["held"] == 11 and summary["misses"] == 0
     assert math.isclose(summary["rate_hz"], 100.0, rel_tol=1e-9)
     assert summary["interval_std"] < 1e-9
+
+
+def test_table_modulation_loop_dispatches_the_dense_loops_actions(random_model, monkeypatch):
+    """An interleaved loop whose kernels read the adaRMS modulations from a ModulationTable
+    dispatches what the dense loop dispatches, tick for tick, with contexts of several ages,
+    and hands the table step whole-step offsets (its steps between finishing ticks see
+    contexts 0, 2 and 3 ticks old)."""
+    from ravel_jax.config import fixture_config
+
+    config = fixture_config(dtype="float32", offset_conditioning=True)
+    model = random_model(config)
+    runs, offsets = {}, []
+    for modulation in ("dense", "table"):
+        kernels = RuntimeKernels(model, RollingConfig(K, 1), pieces=2, modulation=modulation)
+        if modulation == "table":
+            step = kernels.step
+
+            def recording_step(params, table, state, context, p, robot_state, fop_obs=None):
+                offsets.append(np.asarray(p))
+                return step(params, table, state, context, p, robot_state, fop_obs)
+
+            monkeypatch.setattr(kernels, "step", recording_step)
+        runtime = RuntimeConfig(control_hz=HZ, delta0=0.2, max_offset=50, design="interleaved")
+        loop = ActionLoop(kernels, runtime, clock=ManualClock())
+        loop.observe(observation(config, 0))
+        loop.start()
+        run = run_fixed_rate(
+            loop, 7, lambda k, slot: k % 3 == 0 and loop.observe(observation(config, k + 1))
+        )
+        loop.close()
+        runs[modulation] = run.dispatches
+    assert sorted({int(p[0]) for p in offsets}) == [0, 2, 3]
+    assert all(p.dtype == np.int32 for p in offsets)
+    for dense, table in zip(runs["dense"], runs["table"], strict=True):
+        assert dense.record.offset == table.record.offset
+        assert np.abs(dense.actions).max() > 0.1
+        np.testing.assert_allclose(table.actions, dense.actions, rtol=0, atol=2e-5)
+
+
+def test_table_modulation_is_checked(model):
+    with pytest.raises(ValueError, match="modulation must be one of"):
+        RuntimeKernels(model, RollingConfig(K, 1), modulation="lookup")
+    pi0 = load_policy(dtype="float32").model.config.replace(pi05=False).create(nnx.Rngs(0))
+    with pytest.raises(ValueError, match="needs pi0.5"):
+        RuntimeKernels(pi0, RollingConfig(K, 1), modulation="table")

@@ -4,9 +4,10 @@ Each tick (paper section 3.2):
   1. takes the newest published context and the newest observation;
   2. p = round((tick start - receipt time of the context's observation) * control_hz), the
      context's age in control steps, and delta = p / K + delta0 (`temporal_offset`);
-  3. runs `rolling_step` with delta, the newest observation's robot state and, for a model with
-     FOP, the newest observation as `fop_obs`; the released slot's h actions are dispatched,
-     stamped with the context's observation time.
+  3. runs `rolling_step` with delta (with kernels of modulation "table", `rolling_step_table`
+     with p and the loop's ModulationTable), the newest observation's robot state and, for a
+     model with FOP, the newest observation as `fop_obs`; the released slot's h actions are
+     dispatched, stamped with the context's observation time.
 
 Designs (DESIGN.md section 4), `RuntimeConfig.design`:
   "threads": a `ContextWorker` thread encodes the newest observation whenever one newer than
@@ -42,7 +43,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ravel_jax.observation import Observation
-from ravel_jax.rolling import temporal_offset
 from ravel_jax.runtime.clock import Clock, MonotonicClock
 from ravel_jax.runtime.context_worker import (
     ContextBoard,
@@ -146,6 +146,7 @@ class ActionLoop:
         self._last: Dispatch | None = None
         self._held_since: int | None = None
         self._ticks = 0
+        self._step_params = kernels.step_params(config.delta0, config.max_offset)
 
     def _default_encoder(self) -> Callable[[Observation], Any]:
         kernels = self.kernels
@@ -221,32 +222,30 @@ class ActionLoop:
                 self._ticks, self._ticks - self._held_since, source_seq, p,
             )
             self._held_since = None
-        delta = self._delta(p, newest.obs.batch_size)
-        params = self.kernels.params
+        offset = self.kernels.offset(p, newest.obs.batch_size, self.config.delta0)
+        step_params = self._step_params
         if finishing:
             actions, self._state, context = self.kernels.finishing_tick(
-                params, job.carry, job.source.obs, self._state, delta, newest.obs.state,
+                *step_params, job.carry, job.source.obs, self._state, offset, newest.obs.state,
                 newest.fop_obs,
             )
             self._finish_piece(job, context)
         else:
             actions, self._state = self.kernels.step(
-                params, self._state, published.context, delta, newest.obs.state, newest.fop_obs
+                *step_params, self._state, published.context, offset, newest.obs.state,
+                newest.fop_obs,
             )
             if job is not None:
                 # Queued behind the step: the action is out when the step is done, and the
                 # piece runs while the loop waits for the next tick.
-                carry = self.kernels.piece_only(job.piece)(params, job.carry, job.source.obs)
+                carry = self.kernels.piece_only(job.piece)(
+                    self.kernels.params, job.carry, job.source.obs
+                )
                 self._finish_piece(job, carry)
         actions = np.asarray(actions)
         record = self._record(started, source_time, p, False, scheduled_at, deadline)
         self._last = Dispatch(actions, record)
         return self._last
-
-    def _delta(self, p: int, batch: int):
-        if not self.kernels.model_config.offset_conditioning:
-            return None
-        return temporal_offset(np.full((batch,), p), self.kernels.rolling_config.num_slots, self.config.delta0)
 
     def _next_job(self, newest: StampedObservation) -> _Job | None:
         """The interleaved prefill to advance this tick (None: threads design, or nothing new)."""

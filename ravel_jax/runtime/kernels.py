@@ -2,17 +2,25 @@
 
     encode(params, obs) -> PrefixContext                        the whole prefill (cold start,
                                                                   the threads design's worker)
-    step(params, state, context, delta, robot_state, fop_obs)   one rolling update,
+    step(*step_params, state, context, offset, robot_state, fop_obs)   one rolling update,
         -> (actions [B, h, A], state)                              `RollingPolicy.rolling_step`
+                                                                  (or `rolling_step_table`)
     piece_only(i)(params, carry, obs) -> carry or PrefixContext  prefill piece i alone (the
                                                                   interleaved design runs it
                                                                   after the tick's step, and
                                                                   while the loop holds)
-    finishing_tick(params, carry, obs, state, delta, robot_state, fop_obs)
+    finishing_tick(*step_params, carry, obs, state, offset, robot_state, fop_obs)
         -> (actions [B, h, A], state, PrefixContext)            the last piece, then the rolling
                                                                   update against the context it
-                                                                  just finished (delta: that
-                                                                  context's offset)
+                                                                  just finished (offset: that
+                                                                  context's)
+
+`step_params(delta0, max_offset)` gives the leading arguments of `step` and `finishing_tick` for
+one loop, and `offset(p, batch, delta0)` the offset argument for a context p control steps old:
+with modulation "dense" they are (params,) and delta = p / K + delta0 [B] float32; with "table"
+(pi0.5) they are (params, the loop's ModulationTable, built once for its delta0 and max_offset)
+and p itself [B] int32, and the step reads the adaRMS modulations from the table instead of
+their weights (`ravel_jax.rolling.ModulationTable`).
 
 Piece 0 starts a fresh carry (its `carry` argument is ignored: pass None). The rolling state and
 the carry (except into the last piece) are donated; a context is never donated, so a published
@@ -33,10 +41,13 @@ import jax
 
 from ravel_jax.models.pi0 import Pi0
 from ravel_jax.observation import Observation
-from ravel_jax.rolling import RollingConfig, RollingPolicy, rolling_update
+import numpy as np
+
+from ravel_jax.rolling import RollingConfig, RollingPolicy, rolling_update, temporal_offset
 from ravel_jax.runtime.interleaved import Piece, finish, plan_pieces, run_piece, start_carry
 
 BALANCES = ("flops", "measured")
+MODULATIONS = ("dense", "table")
 
 
 class RuntimeKernels:
@@ -47,6 +58,9 @@ class RuntimeKernels:
     balance: how the pieces are cut: "flops" (`plan_pieces`' default) or "measured" (each unit
     timed on this device first, `measure_unit_costs`: a piece then takes about 1 / N of the
     prefill's time, which is what a control tick has to fit). `unit_costs` holds the costs used.
+
+    modulation: where a step's adaRMS modulations come from, "dense" (their Dense weights) or
+    "table" (a per-loop ModulationTable; pi0.5 only). See the module docstring.
     """
 
     def __init__(
@@ -57,9 +71,15 @@ class RuntimeKernels:
         layout: str = "stacked",
         attention: str = "xla",
         balance: str = "flops",
+        modulation: str = "dense",
     ):
         if balance not in BALANCES:
             raise ValueError(f"balance must be one of {BALANCES}, got {balance!r}")
+        if modulation not in MODULATIONS:
+            raise ValueError(f"modulation must be one of {MODULATIONS}, got {modulation!r}")
+        if modulation == "table" and not model.config.pi05:
+            raise ValueError("modulation 'table' needs pi0.5 (adaRMS); this model is pi0")
+        self.modulation = modulation
         self.policy = RollingPolicy(model, rolling_config, layout, attention)
         self.params = self.policy.params
         self.model_config = model.config
@@ -70,7 +90,8 @@ class RuntimeKernels:
         )
         self.pieces = plan_pieces(model.config, pieces, self.unit_costs)
         self.encode = self.policy.encode_context
-        self.step = self.policy.rolling_step
+        tabled = modulation == "table"
+        self.step = self.policy.rolling_step_table if tabled else self.policy.rolling_step
         merge = self.policy.merge
         last = len(self.pieces) - 1
 
@@ -78,11 +99,11 @@ class RuntimeKernels:
             carry = run_piece(model, self.pieces[i], start_carry(model, obs) if i == 0 else carry, obs)
             return finish(carry) if i == last else carry
 
-        def finishing_tick(params, carry, obs, state, delta, robot_state, fop_obs=None):
+        def finishing_tick(params, table, carry, obs, state, offset, robot_state, fop_obs=None):
             model = merge(params)
             context = advance(model, last, carry, obs)
             actions, state = rolling_update(
-                model, rolling_config, state, context, robot_state, delta, fop_obs
+                model, rolling_config, state, context, robot_state, offset, fop_obs, table
             )
             return actions, state, context
 
@@ -94,8 +115,26 @@ class RuntimeKernels:
 
         # The last carry becomes the context; its token stream has no output to reuse, so the
         # carry into the last piece is not donated.
-        self.finishing_tick = jax.jit(finishing_tick, donate_argnums=3)
+        tick = jax.jit(finishing_tick, donate_argnums=4)
+        self.finishing_tick = tick if tabled else lambda params, *rest: tick(params, None, *rest)
         self._only = [make_only(i) for i in range(len(self.pieces))]
+
+    def step_params(self, delta0: float = 0.0, max_offset: int = 0) -> tuple:
+        """The leading arguments of `step` and `finishing_tick` for a loop at offset bias delta0
+        that holds past max_offset control steps: (params,), or (params, ModulationTable)."""
+        if self.modulation == "dense":
+            return (self.params,)
+        table = self.policy.modulation_table(self.params, delta0, max_offset)
+        return self.params, jax.block_until_ready(table)
+
+    def offset(self, p: int, batch: int, delta0: float = 0.0):
+        """The offset argument of a step whose context is p control steps old, for B robots
+        (None for a model without offset conditioning)."""
+        if not self.model_config.offset_conditioning:
+            return None
+        if self.modulation == "table":
+            return np.full((batch,), p, np.int32)
+        return temporal_offset(np.full((batch,), p), self.rolling_config.num_slots, delta0)
 
     def piece_only(self, i: int):
         return self._only[i]

@@ -111,6 +111,7 @@ def policy_server(
     layout: str = "stacked",
     attention: str = "xla",
     balance: str = "flops",
+    modulation: str = "dense",
     host: str = "127.0.0.1",
     port: int = 0,
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES,
@@ -126,8 +127,9 @@ def policy_server(
     `layout` the rolling kernels' weight layout ("stacked": openpi's arrays and numerics;
     "serving": fused and unrolled, faster on a GPU) and `attention` their attention ("xla":
     openpi's numerics; "cudnn": fused kernels, GPU only), see `RollingPolicy`; `balance` how
-    the pieces are cut ("flops", or "measured" on this device, `RuntimeKernels`). The metadata
-    frame names the mode and its settings.
+    the pieces are cut ("flops", or "measured" on this device, `RuntimeKernels`); `modulation`
+    where a step's adaRMS modulations come from ("dense" weights, or a precomputed "table",
+    pi0.5 only, `RuntimeKernels`). The metadata frame names the mode and its settings.
     """
     config = policy.model.config
     metadata = {
@@ -168,7 +170,9 @@ def policy_server(
         rolling_config = RollingConfig(
             config.action_horizon // actions_per_slot, actions_per_slot, policy.relative_dims
         )
-        kernels = RuntimeKernels(policy.model, rolling_config, pieces, layout, attention, balance)
+        kernels = RuntimeKernels(
+            policy.model, rolling_config, pieces, layout, attention, balance, modulation
+        )
         clock = MonotonicClock()
         if warmup:
             compile_loop(kernels, runtime_config)
@@ -184,6 +188,7 @@ def policy_server(
             max_offset=runtime_config.max_offset,
             pieces=len(kernels.pieces),
             balance=balance,
+            modulation=modulation,
         )
         make_session = lambda: RollingSession(policy, kernels, runtime_config, clock)  # noqa: E731
     else:
