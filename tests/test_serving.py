@@ -57,7 +57,8 @@ def sync_server(policy):
 def rolling_server(policy):
     config = RuntimeConfig(control_hz=30.0, design="threads")
     server = policy_server(
-        policy, "rolling", runtime_config=config, layout="serving", max_request_bytes=MAX_REQUEST_BYTES
+        policy, "rolling", runtime_config=config, layout="serving", modulation="table",
+        max_request_bytes=MAX_REQUEST_BYTES,
     )
     yield server.start()
     server.close()
@@ -116,6 +117,7 @@ def test_rolling_mode_returns_one_slot_per_step(openpi_client, policy, rolling_s
     assert metadata["mode"] == "rolling" and metadata["design"] == "threads" and metadata["attention"] == "xla"
     assert metadata["actions_per_reply"] == 1 and metadata["num_slots"] == 10
     assert metadata["layout"] == "serving" and metadata["balance"] == "flops"
+    assert metadata["modulation"] == "table"
     replies = [client.infer(raw_observation(policy, seed)) for seed in range(4)]
     assert len(context_workers()) >= 1
     client._ws.close()
