@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# The GPU benchmarks of the open issues, in priority order, for one device lease of at most
+# 600 s per command: part A is issue 7's runtime table (interleaved first) and issue 3's latency
+# table, part B the profiles and the variants. Every step has its own time limit, so a lease cut
+# short still returns the steps before it; each writes its log and table under OUT_DIR.
+#
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B
+#
+# Run from the repository root (the device tool's copy of the working tree has no .git, so the
+# commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
+set -o pipefail
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B}
+cd "$(dirname "$0")"
+export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
+export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
+mkdir -p "$out"
+
+step() {  # step NAME SECONDS ARGS...: runs one benchmark, logs to OUT_DIR/NAME.log
+    local name=$1 seconds=$2
+    shift 2
+    echo "== $name (limit ${seconds} s)"
+    timeout "$seconds" python3 "$@" 2>&1 | grep -v "^W0\|^I0" | tee "$out/$name.log"
+}
+
+rows=rolling_step,rolling_step_table,encode_context,sync_rolling_10,sync_full_10
+rows=$rows,first_action_rolling,first_action_full,siglip_x3,llm_prefill
+case $part in
+    A)
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step runtime 320 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
+            --pieces 2 --threads-pieces 1 --results "$out/runtime.md"
+        step rolling 170 bench_rolling.py --layout serving --rows "$rows" --repeats 200 \
+            --prefill-repeats 30 --results "$out/rolling.md"
+        step profile_encode 55 profile_rolling.py --layout serving --function encode_context \
+            --steps 5 --top 40
+        ;;
+    B)
+        step profile_step 50 profile_rolling.py --layout serving --steps 10 --top 45 \
+            --hlo "$out/step_hlo.txt"
+        step variants 250 rolling_variants.py --rows rolling_step,rolling_step_table,encode_context,siglip_x3 \
+            --repeats 200 --prefill-repeats 20 --timeout 82 --variant base=serving \
+            --variant cudnn=serving/cudnn --variant cublas=serving:--xla_gpu_enable_triton_gemm=false \
+            --results "$out/variants.md"
+        step runtime_table 260 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
+            --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
+        ;;
+    *)
+        echo "part must be A or B, got $part" >&2
+        exit 2
+        ;;
+esac
