@@ -223,8 +223,8 @@ class Pi0(nnx.Module):
         `state` [B, A] is read only for pi0's state token (pi0.5 may take None). `fop_obs`: the
         current observation (images [B, h, w, 3], state [B, A]); required with FOP, else None.
         `modulation`: pi0.5's adaRMS modulations of this pass, leading axes [B, H], already
-        computed (`ravel_jax.rolling.ModulationTable`); they then stand for `time` and `offset`,
-        which must be None.
+        computed (`ravel_jax.rolling.ModulationTable`); they then stand for the conditioning of
+        `time` and `offset` (time goes unread; offset must be None).
         """
         if modulation is not None:
             if not self.config.pi05:

@@ -38,11 +38,10 @@ import statistics
 import time
 
 import jax
+import numpy as np
 
 from ravel_jax.models.pi0 import Pi0
 from ravel_jax.observation import Observation
-import numpy as np
-
 from ravel_jax.rolling import RollingConfig, RollingPolicy, rolling_update, temporal_offset
 from ravel_jax.runtime.interleaved import Piece, finish, plan_pieces, run_piece, start_carry
 
