@@ -189,8 +189,9 @@ def gather_modulation(
     """
     k = config.num_slots
     scaled = time * k
-    level = jnp.round(scaled).astype(jnp.int32) - 1
-    on_grid = (jnp.abs(scaled - jnp.round(scaled)) <= 1e-4) & (level >= 0)
+    nearest = jnp.round(scaled)
+    level = nearest.astype(jnp.int32) - 1
+    on_grid = (jnp.abs(scaled - nearest) <= 1e-4) & (level >= 0)
     # An index past the end is filled with NaN (a negative one would wrap).
     level = jnp.repeat(jnp.where(on_grid, level, k), config.actions_per_slot, axis=1)
 

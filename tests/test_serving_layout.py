@@ -14,15 +14,10 @@ from ravel_jax.observation import Observation
 
 
 @pytest.fixture(scope="module")
-def model():
+def model(random_model):
     """The fixture-size model with every parameter random (biases and zero-initialised layers
     too, so that a misplaced bias column or modulation would show)."""
-    model = fixture_config(dtype="float32").create(nnx.Rngs(5))
-    graphdef, state = nnx.split(model)
-    leaves, treedef = jax.tree.flatten(state)
-    keys = jax.random.split(jax.random.key(6), len(leaves))
-    leaves = [0.3 * jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)]
-    return nnx.merge(graphdef, jax.tree.unflatten(treedef, leaves))
+    return random_model(fixture_config(dtype="float32"), scale=0.3)
 
 
 def observation(config):
