@@ -14,6 +14,10 @@ part=${2:?usage: gpu_plan.sh OUT_DIR A|B}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
+# One persistent XLA cache for every step and for part B after part A on the same warm machine:
+# the steps compile the same pi0.5 functions, and a cache hit leaves their limits to the timing.
+export JAX_COMPILATION_CACHE_DIR=/tmp/ravel_jax_xla_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
+export JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1
 mkdir -p "$out"
 
 step() {  # step NAME SECONDS ARGS...: runs one benchmark, logs to OUT_DIR/NAME.log
