@@ -354,18 +354,29 @@ class RollingPolicy:
             return rolling_update(merge(params), config, state, context, robot_state, delta, fop_obs)
 
         def synchronous_chunk(params, state, obs, delta0=0.0):
-            """The paper's synchronous protocol: one prefill, then K updates with p = 0..K-1."""
+            """The paper's synchronous protocol: one prefill, then K updates with p = 0..K-1.
+
+            pi0.5 reads the K updates' adaRMS modulations from a ModulationTable of offsets
+            0..K-1 built in the same call: the modulation weights are read once, not K times.
+            """
             model = merge(params)
             context = model.prefill(obs)
             batch = obs.state.shape[0]
+            table = None
+            if model_config.pi05:
+                max_offset = config.num_slots - 1 if uses_offset else None
+                table = build_modulation_table(model, config, delta0, max_offset)
 
             def update(state, p):
-                delta = (
-                    jnp.broadcast_to(temporal_offset(p, config.num_slots, delta0), (batch,))
-                    if uses_offset
-                    else None
+                if not uses_offset:
+                    offset = None
+                elif table is not None:
+                    offset = jnp.broadcast_to(p, (batch,))
+                else:
+                    offset = jnp.broadcast_to(temporal_offset(p, config.num_slots, delta0), (batch,))
+                actions, state = rolling_update(
+                    model, config, state, context, obs.state, offset, table=table
                 )
-                actions, state = rolling_update(model, config, state, context, obs.state, delta)
                 return state, actions
 
             state, actions = jax.lax.scan(update, state, jnp.arange(config.num_slots))

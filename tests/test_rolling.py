@@ -183,19 +183,45 @@ def test_rolling_step_traces_once_over_100_steps(models):
     np.testing.assert_array_equal(np.asarray(state.updates[0]), [4, 3, 2, 1, 0])
 
 
-def test_synchronous_chunk_is_k_rolling_steps_with_offsets_0_to_k_minus_1(models):
-    _, model = models
-    policy = RollingPolicy(model, RollingConfig(num_slots=5, actions_per_slot=2))
-    obs = random_observation(model.config, 4)
-    chunk, after = policy.synchronous_chunk(policy.params, policy.init_state(jax.random.key(1), 1), obs, 0.0)
-    assert chunk.shape == (1, 5, 2, model.config.action_dim)
+def test_synchronous_chunk_is_k_rolling_steps_with_offsets_0_to_k_minus_1(random_model):
+    """The chunk's updates (modulations from a table built in the call) are the dense rolling
+    steps at delta = p / K + delta0, p = 0..K-1 (every parameter random, the offset encoder too,
+    so a wrong offset or slot row would show)."""
+    config = fixture_config(dtype="float32", offset_conditioning=True)
+    policy = RollingPolicy(random_model(config), RollingConfig(num_slots=5, actions_per_slot=2))
+    obs = random_observation(config, 4)
+    chunk, after = policy.synchronous_chunk(policy.params, policy.init_state(jax.random.key(1), 1), obs, 0.1)
+    assert chunk.shape == (1, 5, 2, config.action_dim)
 
     state = policy.init_state(jax.random.key(1), 1)
     context = policy.encode_context(policy.params, obs)
     for p in range(5):
-        actions, state = policy.rolling_step(policy.params, state, context, temporal_offset(jnp.array([p]), 5), obs.state)
-        np.testing.assert_allclose(np.asarray(chunk[:, p]), np.asarray(actions), rtol=0, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(after.x), np.asarray(state.x), rtol=0, atol=1e-5)
+        delta = temporal_offset(jnp.array([p]), 5, 0.1)
+        actions, state = policy.rolling_step(policy.params, state, context, delta, obs.state)
+        assert float(jnp.max(jnp.abs(actions))) > 0.5
+        np.testing.assert_allclose(np.asarray(chunk[:, p]), np.asarray(actions), rtol=0, atol=2e-5)
+    np.testing.assert_allclose(np.asarray(after.x), np.asarray(state.x), rtol=0, atol=2e-5)
+
+
+def test_denoise_is_euler_steps_of_the_dense_velocity(random_model):
+    """pi0.5's denoise (every step's modulations from one batched GEMM) equals Euler steps of
+    velocity computing each step's modulation itself."""
+    config = fixture_config(dtype="float32")
+    model = random_model(config)
+    obs = random_observation(config, 2)
+    noise = jax.random.normal(jax.random.key(3), (1, config.action_horizon, config.action_dim))
+
+    @nnx.jit
+    def both(model):
+        context = model.prefill(obs)
+        x = noise
+        for t in flow.euler_times(4):
+            x = x - 0.25 * model.velocity(context, obs.state, x, jnp.full((1,), t))
+        return model.denoise(context, obs.state, noise, num_steps=4), x
+
+    ours, expected = both(model)
+    assert float(jnp.max(jnp.abs(expected - noise))) > 0.5
+    np.testing.assert_allclose(np.asarray(ours), np.asarray(expected), rtol=0, atol=2e-5)
 
 
 def test_full_denoise_baseline_is_k_euler_steps(models):

@@ -222,7 +222,7 @@ class Pi0(nnx.Module):
 
         `state` [B, A] is read only for pi0's state token (pi0.5 may take None). `fop_obs`: the
         current observation (images [B, h, w, 3], state [B, A]); required with FOP, else None.
-        `modulation`: pi0.5's adaRMS modulations of this pass, leading axes [B, H], already
+        `modulation`: pi0.5's adaRMS modulations of this pass, leading axes [B] or [B, H], already
         computed (`ravel_jax.rolling.ModulationTable`); they then stand for the conditioning of
         `time` and `offset` (time goes unread; offset must be None).
         """
@@ -323,17 +323,33 @@ class Pi0(nnx.Module):
     ) -> Array:
         """Euler integration from `noise` [B, H, A] at t = 1 to t = 0 against a cached prefix.
 
-        `state` [B, A] as in `velocity`.
+        `state` [B, A] as in `velocity`. pi0.5 computes every step's adaRMS modulations up front
+        in one batched GEMM per norm, so their 116.5 M weights (at full size) are read once per
+        call rather than once per step.
         """
         dt = -1.0 / num_steps
         times = jnp.asarray(flow.euler_times(num_steps))
         batch = noise.shape[0]
+        if self.config.pi05:
+            # Layer fields [L, S, 3E] -> [S, L, 3E], so that the scan hands step s its rows.
+            by_step = self.expert_modulation(self.time_conditioning(times), self.PaliGemma.llm.dtype)
+            by_step = Modulation(
+                jnp.moveaxis(by_step.pre_attention, 1, 0), jnp.moveaxis(by_step.pre_ffw, 1, 0), by_step.final
+            )
+        else:
+            by_step = None
 
-        def step(x_t, t):
-            v_t = self.velocity(context, state, x_t, jnp.broadcast_to(t, (batch,)))
+        def step(x_t, per_step):
+            t, modulation = per_step
+            if modulation is not None:
+                # One step's rows, broadcast over the batch: leading axes [B].
+                modulation = Modulation(
+                    *(jnp.broadcast_to(m[..., None, :], (*m.shape[:-1], batch, m.shape[-1])) for m in modulation)
+                )
+            v_t = self.velocity(context, state, x_t, jnp.broadcast_to(t, (batch,)), modulation=modulation)
             return x_t + dt * v_t, None
 
-        x_0, _ = jax.lax.scan(step, noise, times)
+        x_0, _ = jax.lax.scan(step, noise, (times, by_step))
         return x_0
 
 
