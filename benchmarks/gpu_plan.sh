@@ -4,13 +4,15 @@
 # table, part B the profiles and the variants. Every step has its own time limit, so a lease cut
 # short still returns the steps before it; each writes its log and table under OUT_DIR.
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|L
+#
+# L is part A cut to fit a lease of about 400 s (what is left after refused starts).
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|L}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|L}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -49,8 +51,16 @@ case $part in
         step runtime_table 260 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
+    L)  # part A's two tables for a lease of about 400 s: one design each, fewer rows
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step runtime 240 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
+            --pieces 2 --threads-pieces 1 --results "$out/runtime.md"
+        step rolling 150 bench_rolling.py --layout serving \
+            --rows rolling_step,rolling_step_table,encode_context,sync_full_10,sync_rolling_10,first_action_rolling,siglip_x3,llm_prefill \
+            --repeats 200 --prefill-repeats 20 --results "$out/rolling.md"
+        ;;
     *)
-        echo "part must be A or B, got $part" >&2
+        echo "part must be A, B or L, got $part" >&2
         exit 2
         ;;
 esac
