@@ -357,7 +357,9 @@ class RollingPolicy:
             """The paper's synchronous protocol: one prefill, then K updates with p = 0..K-1.
 
             pi0.5 reads the K updates' adaRMS modulations from a ModulationTable of offsets
-            0..K-1 built in the same call: the modulation weights are read once, not K times.
+            0..K-1 built in the same call: the modulation weights are read once, not K times
+            (so, as in `rolling_step_table`, a state with a slot time off the grid k / K, which
+            no rolling update makes, gives NaN actions).
             """
             model = merge(params)
             context = model.prefill(obs)
