@@ -330,22 +330,22 @@ class Pi0(nnx.Module):
         dt = -1.0 / num_steps
         times = jnp.asarray(flow.euler_times(num_steps))
         batch = noise.shape[0]
+        by_step = None
         if self.config.pi05:
-            # Layer fields [L, S, 3E] -> [S, L, 3E], so that the scan hands step s its rows.
-            by_step = self.expert_modulation(self.time_conditioning(times), self.PaliGemma.llm.dtype)
+            mods = self.expert_modulation(self.time_conditioning(times), self.PaliGemma.llm.dtype)
+            # Each field [..., S, 3E] -> [S, ..., B, 3E]: the scan hands step s its rows, leading
+            # axes [B].
             by_step = Modulation(
-                jnp.moveaxis(by_step.pre_attention, 1, 0), jnp.moveaxis(by_step.pre_ffw, 1, 0), by_step.final
+                *(
+                    jnp.broadcast_to(
+                        jnp.moveaxis(m, -2, 0)[..., None, :], (num_steps, *m.shape[:-2], batch, m.shape[-1])
+                    )
+                    for m in mods
+                )
             )
-        else:
-            by_step = None
 
         def step(x_t, per_step):
             t, modulation = per_step
-            if modulation is not None:
-                # One step's rows, broadcast over the batch: leading axes [B].
-                modulation = Modulation(
-                    *(jnp.broadcast_to(m[..., None, :], (*m.shape[:-1], batch, m.shape[-1])) for m in modulation)
-                )
             v_t = self.velocity(context, state, x_t, jnp.broadcast_to(t, (batch,)), modulation=modulation)
             return x_t + dt * v_t, None
 
