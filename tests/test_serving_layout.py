@@ -46,7 +46,9 @@ def test_serving_layout_matches_stacked(model):
     serving_model = to_serving_layout(nnx.merge(*nnx.split(model)))
     assert serving_model.PaliGemma.llm.unroll and not model.PaliGemma.llm.unroll
     assert serving_model.PaliGemma.img.Transformer.unroll
-    assert hasattr(serving_model.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0, "qkv")
+    siglip_attention = serving_model.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0
+    assert hasattr(siglip_attention, "qkv") and hasattr(siglip_attention, "out_proj")
+    assert not hasattr(siglip_attention, "out")
     for a, b in zip(stacked, outputs(serving_model, obs)):
         # f32 summation order only (values up to ~10 at this weight scale); a misplaced
         # projection column moves them by ~1.
@@ -69,6 +71,9 @@ def test_serving_layout_holds_the_same_weights_rearranged(model):
     width = attn.key.kernel.shape[1]
     np.testing.assert_array_equal(np.asarray(fused.w[3]).reshape(width, 3, -1)[:, 1], np.asarray(attn.key.kernel[3]).reshape(width, -1))
     np.testing.assert_array_equal(np.asarray(fused.b[3]).reshape(3, -1)[2], np.asarray(attn.value.bias[3]).reshape(-1))
+    out = serving.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0.out_proj
+    np.testing.assert_array_equal(np.asarray(out.w[3]), np.asarray(attn.out.kernel[3]).reshape(-1, width))
+    np.testing.assert_array_equal(np.asarray(out.b[3]), np.asarray(attn.out.bias[3]))
 
 
 def test_attention_choice_is_checked_and_leaves_the_callers_model(model):

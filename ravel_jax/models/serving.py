@@ -9,12 +9,14 @@ array per layer) but
 
 - fuses q and kv into one [L, D, (N + 2K) H] matrix `qkv_proj` and the MLP branches into one
   [L, D, 2F] matrix `gate_up`, each read by one plain GEMM with no transpose in the program;
-- fuses SigLIP's query / key / value into one [L, W, 3NH] matrix `qkv` (with its bias);
+- fuses SigLIP's query / key / value into one [L, W, 3NH] matrix `qkv` (with its bias) and
+  flattens its output projection to [L, NH, W] (`out_proj`), which the GEMM reads as stored
+  (the [L, N, H, W] kernel cost one weight transpose per layer per encode);
 - runs both layer stacks unrolled (straight-line code, no loop to sync on), and with them the
   K steps of the synchronous paths (`Pi0.denoise`, `RollingPolicy.synchronous_chunk`).
 
 The layer `__call__` is the same code; `Attention._project`, `FeedForward` and SigLIP's
-`MultiHeadDotProductAttention._project` read the fused matrices when present. One way: parameter
+`MultiHeadDotProductAttention` read the fused matrices when present. One way: parameter
 paths change, so keep the checkpoint-layout model for saving.
 """
 
@@ -69,7 +71,8 @@ def fuse_siglip_projections(block: nnx.Module) -> nnx.Module:
     """Rearranges a stacked SigLIP `EncoderBlock` for serving, in place, and returns it.
 
     query / key / value (kernel [L, W, N, H], bias [L, N, H]) become `qkv` with w [L, W, 3NH]
-    and b [L, 3NH] (columns: q, then k, then v).
+    and b [L, 3NH] (columns: q, then k, then v); out (kernel [L, N, H, W], bias [L, W]) becomes
+    `out_proj` with w [L, NH, W] (rows: heads, then head dims) and the same bias.
     """
     attn = block.MultiHeadDotProductAttention_0
     parts = [attn.query, attn.key, attn.value]
@@ -79,6 +82,9 @@ def fuse_siglip_projections(block: nnx.Module) -> nnx.Module:
     for name in ("query", "key", "value"):
         delattr(attn, name)
     attn.qkv = Weight(w, b)
+    out = attn.out
+    attn.out_proj = Weight(out.kernel[...].reshape(depth, -1, width), out.bias[...])
+    del attn.out
     return block
 
 

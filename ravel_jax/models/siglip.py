@@ -113,6 +113,11 @@ class MultiHeadDotProductAttention(nnx.Module):
             logits = jnp.einsum("BQNH,BKNH->BNQK", q, k)
             probs = jax.nn.softmax(logits, axis=-1)
             encoded = jnp.einsum("BNQK,BKNH->BQNH", probs, v)
+        # encoded: [B, P, N, H]; the serving layout's out_proj.w is the out kernel as [NH, W].
+        if hasattr(self, "out_proj"):
+            dtype = compute_dtype(self.dtype)
+            w, bias = self.out_proj.w[...].astype(dtype), self.out_proj.b[...].astype(dtype)
+            return jnp.dot(encoded.reshape(*encoded.shape[:2], -1).astype(dtype), w) + bias
         return self.out(encoded)
 
 
