@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The GPU benchmarks of the open issues, in priority order, for one device lease of at most
 # 600 s per command: part A is issue 7's runtime table (interleaved first), issue 3's latency
-# table and the cuDNN step, part B the profiles and the variants. Every step has its own time
-# limit, so a lease cut short still returns the steps before it; each writes its log and table
-# under OUT_DIR.
+# table, the prefill's profile and the cuDNN step; part B the step's profile and the variants.
+# Every step has its own time limit, so a lease cut short still returns the steps before it;
+# each writes its log and table under OUT_DIR.
 #
 #   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|L
 #
@@ -35,19 +35,20 @@ rows=$rows,first_action_rolling,first_action_full,siglip_x3,llm_prefill
 case $part in
     A)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step runtime 320 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
+        step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
             --pieces 2 --threads-pieces 1 --results "$out/runtime.md"
-        step rolling 170 bench_rolling.py --layout serving --rows "$rows" --repeats 200 \
+        step rolling 165 bench_rolling.py --layout serving --rows "$rows" --repeats 200 \
             --prefill-repeats 30 --results "$out/rolling.md"
+        # SigLIP ran at about 63 TFLOP/s on the H200 (d356380): where do its 8.6 ms go?
+        step profile_encode 50 profile_rolling.py --layout serving --function encode_context \
+            --steps 5 --top 40
         # cuDNN attention launches 247 kernels per step against 319 (count_kernels.py): is it faster?
-        step rolling_cudnn 90 bench_rolling.py --layout serving --attention cudnn \
+        step rolling_cudnn 60 bench_rolling.py --layout serving --attention cudnn \
             --rows rolling_step,rolling_step_table --repeats 200 --results "$out/rolling_cudnn.md"
         ;;
     B)
         step profile_step 50 profile_rolling.py --layout serving --steps 10 --top 45 \
             --hlo "$out/step_hlo.txt"
-        step profile_encode 55 profile_rolling.py --layout serving --function encode_context \
-            --steps 5 --top 40
         step variants 230 rolling_variants.py --rows rolling_step,rolling_step_table,encode_context,siglip_x3 \
             --repeats 200 --prefill-repeats 20 --timeout 75 --variant base=serving \
             --variant cudnn=serving/cudnn --variant pallas=serving/pallas \
