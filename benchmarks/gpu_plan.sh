@@ -5,15 +5,16 @@
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|L
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|L|S
 #
-# L is part A cut to fit a lease of about 400 s (what is left after refused starts).
+# L is part A cut to fit a lease of about 400 s (what is left after refused starts), S issue 3's
+# goal rows alone for about 250 s.
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|L}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|L}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|L|S}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|L|S}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -64,8 +65,14 @@ case $part in
             --rows rolling_step,rolling_step_table,encode_context,sync_full_10,sync_rolling_10,first_action_rolling,siglip_x3,llm_prefill \
             --repeats 200 --prefill-repeats 20 --results "$out/rolling.md"
         ;;
+    S)  # issue 3's goal rows alone, for a lease of about 250 s
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step rolling 170 bench_rolling.py --layout serving \
+            --rows rolling_step,encode_context,sync_full_10,siglip_x3,llm_prefill \
+            --repeats 200 --prefill-repeats 20 --results "$out/rolling.md"
+        ;;
     *)
-        echo "part must be A, B or L, got $part" >&2
+        echo "part must be A, B, L or S, got $part" >&2
         exit 2
         ;;
 esac
