@@ -93,13 +93,15 @@ class MultiHeadDotProductAttention(nnx.Module):
         matrix `qkv.w` [W, 3NH] (columns: q, k, v; heads within each) with bias `qkv.b` [3NH].
         """
         if hasattr(self, "qkv"):
-            dtype = compute_dtype(self.dtype)
             b, p, _ = x.shape
-            w, bias = self.qkv.w[...].astype(dtype), self.qkv.b[...].astype(dtype)
-            y = jnp.dot(x.astype(dtype), w) + bias
-            y = y.reshape(b, p, 3, -1, self.head_dim)
+            y = self._serving_dense(self.qkv, x).reshape(b, p, 3, -1, self.head_dim)
             return y[:, :, 0], y[:, :, 1], y[:, :, 2]
         return self.query(x), self.key(x), self.value(x)
+
+    def _serving_dense(self, weight, x: Array) -> Array:
+        """x [B, P, I] @ weight.w [I, O] + weight.b [O], in the compute dtype (serving layout)."""
+        dtype = compute_dtype(self.dtype)
+        return jnp.dot(x.astype(dtype), weight.w[...].astype(dtype)) + weight.b[...].astype(dtype)
 
     def __call__(self, x: Array) -> Array:
         # q, k, v: [B, P, N, H]
@@ -115,9 +117,7 @@ class MultiHeadDotProductAttention(nnx.Module):
             encoded = jnp.einsum("BNQK,BKNH->BQNH", probs, v)
         # encoded: [B, P, N, H]; the serving layout's out_proj.w is the out kernel as [NH, W].
         if hasattr(self, "out_proj"):
-            dtype = compute_dtype(self.dtype)
-            w, bias = self.out_proj.w[...].astype(dtype), self.out_proj.b[...].astype(dtype)
-            return jnp.dot(encoded.reshape(*encoded.shape[:2], -1).astype(dtype), w) + bias
+            return self._serving_dense(self.out_proj, encoded.reshape(*encoded.shape[:2], -1))
         return self.out(encoded)
 
 
