@@ -34,6 +34,13 @@ def compute_dtype(dtype, *arrays: Array):
     return jnp.dtype(dtype) if dtype is not None else jnp.result_type(*arrays)
 
 
+def dense(x: Array, kernel: Array, bias: Array, dtype=None) -> Array:
+    """`x @ kernel + bias` under openpi's dtype rules (module docstring): x [..., in], kernel
+    [in, out], bias [out]; `dtype` the compute dtype, or None to promote."""
+    dtype = compute_dtype(dtype, x, kernel, bias)
+    return jnp.dot(x.astype(dtype), kernel.astype(dtype)) + bias.astype(dtype)
+
+
 class Dense(nnx.Module):
     """`y = x @ kernel + bias`; kernel [*stack, in, out], bias [*stack, out].
 
@@ -59,6 +66,4 @@ class Dense(nnx.Module):
 
     def __call__(self, x: Array, dtype=None) -> Array:
         """x [..., in] -> [..., out]; `dtype` overrides the layer's compute dtype for this call."""
-        kernel, bias = self.kernel[...], self.bias[...]
-        dtype = compute_dtype(dtype or self.dtype, x, kernel, bias)
-        return jnp.dot(x.astype(dtype), kernel.astype(dtype)) + bias.astype(dtype)
+        return dense(x, self.kernel[...], self.bias[...], dtype or self.dtype)

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ravel_jax.config import SiglipConfig
-from ravel_jax.models.linear import Dense, compute_dtype, lecun_normal, zeros
+from ravel_jax.models.linear import Dense, compute_dtype, dense, lecun_normal, zeros
 from ravel_jax.models.scan import scan_layers
 
 Array = jax.Array
@@ -94,14 +94,9 @@ class MultiHeadDotProductAttention(nnx.Module):
         """
         if hasattr(self, "qkv"):
             b, p, _ = x.shape
-            y = self._serving_dense(self.qkv, x).reshape(b, p, 3, -1, self.head_dim)
+            y = dense(x, self.qkv.w[...], self.qkv.b[...], self.dtype).reshape(b, p, 3, -1, self.head_dim)
             return y[:, :, 0], y[:, :, 1], y[:, :, 2]
         return self.query(x), self.key(x), self.value(x)
-
-    def _serving_dense(self, weight, x: Array) -> Array:
-        """x [B, P, I] @ weight.w [I, O] + weight.b [O], in the compute dtype (serving layout)."""
-        dtype = compute_dtype(self.dtype)
-        return jnp.dot(x.astype(dtype), weight.w[...].astype(dtype)) + weight.b[...].astype(dtype)
 
     def __call__(self, x: Array) -> Array:
         # q, k, v: [B, P, N, H]
@@ -117,7 +112,8 @@ class MultiHeadDotProductAttention(nnx.Module):
             encoded = jnp.einsum("BNQK,BKNH->BQNH", probs, v)
         # encoded: [B, P, N, H]; the serving layout's out_proj.w is the out kernel as [NH, W].
         if hasattr(self, "out_proj"):
-            return self._serving_dense(self.out_proj, encoded.reshape(*encoded.shape[:2], -1))
+            flat = encoded.reshape(*encoded.shape[:2], -1)
+            return dense(flat, self.out_proj.w[...], self.out_proj.b[...], self.dtype)
         return self.out(encoded)
 
 
