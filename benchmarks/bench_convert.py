@@ -19,7 +19,6 @@ from its torch tensors when `openpi.write_params` stores it, so neither holds th
 from __future__ import annotations
 
 import argparse
-import datetime
 import functools
 import json
 import math
@@ -35,6 +34,7 @@ import time
 
 import ml_dtypes
 import numpy as np
+from report import markdown_table, provenance, publish
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SIZES = REPO.parent / "shared" / "fixtures" / "openpi_pi05_dummy" / "params_openpi_reference_sizes.txt"
@@ -126,22 +126,22 @@ def main() -> None:
         to_jax = _run_child("to-openpi", str(torch_dir), str(back), "--quiet")
         weights = sum(math.prod(s) for s in production_shapes().values())
         weight_bytes = weights * (4 if args.dtype == "float32" else 2)
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO).stdout.strip()
-        date = datetime.date.today().isoformat()
-        lines = [
-            f"\n### ravel-convert, full pi0.5 ({weights:,} params, {args.dtype}), {date}, commit {commit}\n",
-            f"Machine: {_machine()}. Weights {weight_bytes / 2**30:.2f} GiB. Each direction ran in its own process.\n",
-            "| direction | wall time | peak RSS | peak / weights | output size |",
-            "| --- | --- | --- | --- | --- |",
-        ]
-        for name, result, output in (("to-pytorch", to_pt, torch_dir), ("to-openpi", to_jax, back)):
-            lines.append(
-                f"| {name} | {result['seconds']:.0f} s | {result['peak_rss_bytes'] / 2**30:.2f} GiB | "
-                f"{result['peak_rss_bytes'] / weight_bytes:.2f}x | {_size(output) / 2**30:.2f} GiB |"
-            )
-        print("\n".join(lines))
-        with open(RESULTS, "a") as results:
-            results.write("\n".join(lines) + "\n")
+        publish(
+            f"ravel-convert, full pi0.5 ({weights:,} params, {args.dtype})",
+            f"{provenance(card=_machine())}. Weights {weight_bytes / 2**30:.2f} GiB. Each direction "
+            "ran in its own process.",
+            markdown_table(
+                ["direction", "wall time", "peak RSS", "peak / weights", "output size"],
+                [
+                    [
+                        name, f"{result['seconds']:.0f} s", f"{result['peak_rss_bytes'] / 2**30:.2f} GiB",
+                        f"{result['peak_rss_bytes'] / weight_bytes:.2f}x", f"{_size(output) / 2**30:.2f} GiB",
+                    ]
+                    for name, result, output in (("to-pytorch", to_pt, torch_dir), ("to-openpi", to_jax, back))
+                ],
+            ),
+            RESULTS,
+        )
     finally:
         if not args.workdir:
             shutil.rmtree(work, ignore_errors=True)

@@ -7,19 +7,17 @@ also physics only (no cameras) and cameras only (render of the reset states), so
 be attributed.
 
     python benchmarks/bench_envs.py --n 1 64 1024 4096 --task intercept_pick
-    python benchmarks/bench_envs.py --append benchmarks/RESULTS.md   # adds a dated table
+    python benchmarks/bench_envs.py --results benchmarks/RESULTS.md   # adds a dated table
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import subprocess
 import time
 
 import jax
 import jax.numpy as jnp
+from report import markdown_table, provenance, publish
 from tqdm import tqdm
 
 from ravel_jax.envs import CameraConfig, make
@@ -78,31 +76,26 @@ def main():
     p.add_argument("--ticks", type=int, default=10)
     p.add_argument("--size", type=int, default=64)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--append", help="markdown file to append the results table to")
+    p.add_argument("--results", help="Markdown file to append the results table to")
     args = p.parse_args()
     rows = []
     for n in tqdm(args.n, desc="env counts"):
         rows.append(measure(args.task, n, args.ticks, args.size, args.repeats, n == max(args.n)))
         tqdm.write(str(rows[-1]))
     device = jax.devices()[0]
-    commit = os.environ.get("RAVEL_COMMIT") or subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
-    lines = [
-        f"\n### Env throughput, {args.task}, 2 cameras {args.size}x{args.size} "
-        f"({device.platform}: {device.device_kind}; {datetime.date.today()}; commit {commit})\n",
-        "| N envs | full steps/s | physics-only steps/s | cameras-only frames/s (2 cams) "
-        "| compile s (full) |",
-        "| --- | --- | --- | --- | --- |",
-    ]
-    lines += [f"| {r['n']} | {r['full']:,.0f} | {r['physics']:,.0f} | {r['cameras']:,.0f} "
-              f"| {r['full_compile_s']:.0f} |" for r in rows]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.append:
-        with open(args.append, "a") as f:
-            f.write(text)
-
+    publish(
+        f"Env throughput, {args.task}, 2 cameras {args.size}x{args.size}",
+        f"{provenance(card=f'{device.platform}: {device.device_kind}')}; {args.ticks} ticks per call, "
+        f"best of {args.repeats}.",
+        markdown_table(
+            ["N envs:", "full steps/s:", "physics-only steps/s:", "cameras-only frames/s (2 cams):", "compile s (full):"],
+            [
+                [r["n"], f"{r['full']:,.0f}", f"{r['physics']:,.0f}", f"{r['cameras']:,.0f}", f"{r['full_compile_s']:.0f}"]
+                for r in rows
+            ],
+        ),
+        args.results,
+    )
 
 if __name__ == "__main__":
     main()

@@ -4,7 +4,8 @@ Random bf16 weights at openpi's real sizes (PaliGemma gemma_2b + gemma_300m expe
 So400m/14), 3 cameras, 200 text tokens, K = 10 slots of h = 1, 32-dim actions, batch 1.
 
 Timed (host clock around each call, `block_until_ready`, after warm-up):
-  encode_context          the VLM prefill: 3 SigLIP passes + Gemma-2B over the prefix
+  encode_context          the VLM prefill: SigLIP over the 3 cameras (one batch) + Gemma-2B
+                          over the prefix
   rolling_step            one offset-conditioned action-expert pass over the K-slot buffer
   rolling_step_table      the same pass reading the adaRMS modulations from a ModulationTable
                           (offsets p = 0..1000) instead of their 116.5 M weights
@@ -24,17 +25,15 @@ with --results, appends it with card, date and commit to a Markdown file.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
-import os
 import statistics
-import subprocess
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from report import markdown_table, provenance, publish
 
 from ravel_jax.config import Pi0Config
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
@@ -106,16 +105,6 @@ def cost(jitted, *args) -> tuple[float, float]:
     if isinstance(analysis, list):
         analysis = analysis[0]
     return analysis.get("flops", 0.0) / 1e9, analysis.get("bytes accessed", 0.0) / 1e6
-
-
-def card_name() -> str:
-    try:
-        return subprocess.run(
-            ["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
-            capture_output=True, text=True, check=True,
-        ).stdout.strip().splitlines()[0]
-    except (OSError, subprocess.CalledProcessError):
-        return jax.devices()[0].device_kind
 
 
 def main(argv=None) -> None:
@@ -237,42 +226,37 @@ def main(argv=None) -> None:
     if "first_action_full" in wanted:
         rows["first_action_full"] = rows["sync_full_10"]
 
-    card = card_name()
-    commit = os.environ.get("RAVEL_COMMIT", "unknown")
-    date = datetime.date.today().isoformat()
     base = statistics.median(rows["sync_full_10"][0]) if "sync_full_10" in rows else None
-    header = (
-        f"\n### Rolling inference latency, pi0.5 size, bf16 ({args.layout} layout, {args.attention} attention{', ' + args.label if args.label else ''})\n\n"
-        f"{card}, {date}, commit {commit}; batch 1, 3 cameras, {args.text_tokens} text tokens, "
-        f"K={args.slots}, h={args.actions_per_slot}, jax {jax.__version__}. Ratio: median over "
-        f"sync_full_10 (the full-denoising baseline, measured in the same run). Roofline: XLA cost "
-        f"analysis at {PEAK_FLOPS / 1e12:.0f} TFLOP/s and {PEAK_BYTES / 1e12:.1f} TB/s (XLA counts a loop body once, so scanned layers under-count).\n\n"
-        "| what | median ms | P95 ms | max ms | ratio | GFLOP | MB accessed | roofline ms |\n"
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
-    )
     summary = {
         name: {"median": statistics.median(ms), "p95": float(np.percentile(ms, 95)), "max": max(ms)}
         for name, (ms, _) in rows.items()
     }
-    lines = []
+    table_rows = []
     for name, (_, flops_bytes) in rows.items():
         median, p95, worst = (summary[name][k] for k in ("median", "p95", "max"))
+        ratio = f"{median / base:.3f}" if base else ""
         if flops_bytes is None:
-            extra = "| | |"
+            roofline = ["", "", ""]
         else:
             gflop, mb = flops_bytes
             roof = max(gflop * 1e9 / PEAK_FLOPS, mb * 1e6 / PEAK_BYTES) * 1e3
-            extra = f"{gflop:.1f} | {mb:.0f} | {roof:.3f} |"
-        lines.append(
-            f"| {name} | {median:.3f} | {p95:.3f} | {worst:.3f} | "
-            f"{median / base:.3f} | {extra}" if base else
-            f"| {name} | {median:.3f} | {p95:.3f} | {worst:.3f} | | {extra}"
-        )
-    table = header + "\n".join(lines) + "\n"
-    print(table)
-    if args.results:
-        with open(args.results, "a") as f:
-            f.write(table)
+            roofline = [f"{gflop:.1f}", f"{mb:.0f}", f"{roof:.3f}"]
+        table_rows.append([name, f"{median:.3f}", f"{p95:.3f}", f"{worst:.3f}", ratio, *roofline])
+    label = f", {args.label}" if args.label else ""
+    size = "fixture size (smoke run)" if args.small else "pi0.5 size, bf16"
+    publish(
+        f"Rolling inference latency, {size} ({args.layout} layout, {args.attention} attention{label})",
+        f"{provenance()}; batch 1, 3 cameras, {args.text_tokens} text tokens, K={args.slots}, "
+        f"h={args.actions_per_slot}. Ratio: median over sync_full_10 (the full-denoising baseline, "
+        f"measured in the same run). Roofline: XLA cost analysis at {PEAK_FLOPS / 1e12:.0f} TFLOP/s "
+        f"and {PEAK_BYTES / 1e12:.1f} TB/s (XLA counts a loop body once, so scanned layers "
+        "under-count).",
+        markdown_table(
+            ["what", "median ms:", "P95 ms:", "max ms:", "ratio:", "GFLOP:", "MB accessed:", "roofline ms:"],
+            table_rows,
+        ),
+        args.results,
+    )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(summary, f)

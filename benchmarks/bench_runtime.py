@@ -21,18 +21,17 @@ observation's receipt time), achieved control rate, tick duration P50 / P95 / ma
 their slot), deadline misses, skipped slots, held ticks and contexts published. Goal: 100 Hz with
 age P95 <= 30 ms and no miss in 10,000 ticks. Each design first runs --warmup ticks (compiling
 everything) on a throwaway loop. Prints a table and, with --results, appends it with card, date
-and commit (env RAVEL_COMMIT) to a Markdown file. Needs jax, flax and numpy only.
+and commit (benchmarks/report.py) to a Markdown file. Needs jax, flax and numpy only.
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
 
 import jax
-from bench_rolling import benchmark_model_config, card_name, random_observation, random_params
+from bench_rolling import benchmark_model_config, random_observation, random_params
 from flax import nnx
+from report import markdown_table, provenance, publish
 
 from ravel_jax.rolling import RollingConfig
 from ravel_jax.runtime import ActionLoop, MonotonicClock, RuntimeConfig, RuntimeKernels, run_fixed_rate
@@ -122,34 +121,33 @@ def main(argv=None) -> None:
         costs = kernels.unit_costs and tuple(f"{c * 1e3:.3f} ms" for c in kernels.unit_costs)
         print(f"{name} [{split}; unit costs {costs}]: {summary}, skipped {skipped}, contexts {contexts}", flush=True)
 
-    card = card_name()
-    commit = os.environ.get("RAVEL_COMMIT", "unknown")
-    date = datetime.date.today().isoformat()
     size = "fixture size (smoke run)" if args.small else "pi0.5 size, bf16"
-    header = (
-        f"\n### Async runtime, threads vs interleaved, {size}, {args.layout} layout, "
-        f"{args.attention} attention, {args.modulation} modulation, pieces cut by {args.balance} cost\n\n"
-        f"{card}, {date}, commit {commit}; {args.ticks} ticks at {args.control_hz:g} Hz, camera "
-        f"{args.camera_hz:g} Hz, batch 1, 3 cameras, {model_config.max_token_len} text tokens, "
-        f"K={rolling_config.num_slots}, h={rolling_config.actions_per_slot}, jax {jax.__version__}. "
-        "Age: dispatch minus source-observation receipt. Jitter: std of dispatch intervals; late: "
-        "P95 of tick start after its slot. Goal: age P95 <= 30 ms, 0 misses.\n\n"
-        "| design | pieces (c: cameras, L: layers) | rate Hz | age P50 ms | age P95 ms | tick P50 ms "
-        "| tick P95 ms | tick max ms | jitter ms | late P95 ms | misses | skipped | held | contexts |\n"
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
+    publish(
+        f"Async runtime, threads vs interleaved, {size}, {args.layout} layout, {args.attention} "
+        f"attention, {args.modulation} modulation, pieces cut by {args.balance} cost",
+        f"{provenance()}; {args.ticks} ticks at {args.control_hz:g} Hz, camera {args.camera_hz:g} Hz, "
+        f"batch 1, 3 cameras, {model_config.max_token_len} text tokens, K={rolling_config.num_slots}, "
+        f"h={rolling_config.actions_per_slot}. Age: dispatch minus source-observation receipt. "
+        "Jitter: std of dispatch intervals; late: P95 of tick start after its slot. Goal: age P95 "
+        "<= 30 ms, 0 misses.",
+        markdown_table(
+            [
+                "design", "pieces (c: cameras, L: layers)", "rate Hz:", "age P50 ms:", "age P95 ms:",
+                "tick P50 ms:", "tick P95 ms:", "tick max ms:", "jitter ms:", "late P95 ms:",
+                "misses:", "skipped:", "held:", "contexts:",
+            ],
+            [
+                [
+                    name, split, f"{s['rate_hz']:.2f}", f"{s['age_p50']:.2f}", f"{s['age_p95']:.2f}",
+                    f"{s['tick_p50']:.3f}", f"{s['tick_p95']:.3f}", f"{s['tick_max']:.3f}",
+                    f"{s['interval_std']:.3f}", f"{s['start_late_p95']:.3f}", s["misses"], skipped,
+                    s["held"], contexts,
+                ]
+                for name, split, s, skipped, contexts in rows
+            ],
+        ),
+        args.results,
     )
-    lines = [
-        f"| {name} | {split} | {s['rate_hz']:.2f} | {s['age_p50']:.2f} | {s['age_p95']:.2f} | "
-        f"{s['tick_p50']:.3f} | {s['tick_p95']:.3f} | {s['tick_max']:.3f} | {s['interval_std']:.3f} | "
-        f"{s['start_late_p95']:.3f} | {s['misses']} | {skipped} | {s['held']} | {contexts} |"
-        for name, split, s, skipped, contexts in rows
-    ]
-    table = header + "\n".join(lines) + "\n"
-    print(table)
-    if args.results:
-        with open(args.results, "a") as f:
-            f.write(table)
-
 
 if __name__ == "__main__":
     main()

@@ -8,7 +8,7 @@ weights, AdamW). One device. For each P and batch size (ascending; a batch stops
 its P when XLA says it needs more memory than the device has): the compiled step's memory
 (XLA memory analysis: arguments + temporaries), the device's peak bytes in use so far, the median
 step time over `--steps` steps after 2 warm-up steps, samples/s and offset-samples/s (B * P /
-s). Prints a table and, with --results, appends it with card, date and commit (env RAVEL_COMMIT)
+s). Prints a table and, with --results, appends it with card, date and commit (benchmarks/report.py)
 to a Markdown file.
 
     XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 python3 benchmarks/bench_train.py --results benchmarks/RESULTS.md
@@ -19,14 +19,13 @@ An execution that runs out of device memory (RESOURCE_EXHAUSTED) also ends its P
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
 import statistics
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from report import markdown_table, provenance, publish
 
 from ravel_jax.config import Pi0Config, fixture_config
 from ravel_jax.models.pi0 import param_shapes
@@ -164,33 +163,23 @@ def main(argv=None) -> None:
             loss = float(metrics["loss"])
             print(f"P={p} B={b}: {median * 1e3:.1f} ms/step, {b / median:.1f} samples/s, loss {loss:.3f}")
 
-    card = jax.devices()[0].device_kind
-    commit = os.environ.get("RAVEL_COMMIT", "unknown")
-    date = datetime.date.today().isoformat()
     by_key = {(r[0], r[1]): r[2] for r in rows}
-    header = (
-        f"\n### Streaming-aligned training throughput, {model_label}, VLM frozen\n\n"
-        f"{card}, {date}, commit {commit}; jax {jax.__version__}; 3 cameras, 200 text tokens, "
-        f"K=10, h=1; trained {trained / 1e6:.1f} M f32, frozen {frozen / 1e6:.1f} M bf16; median of "
-        f"{args.steps} steps. step memory: XLA memory analysis (args + temps + outputs - aliased); "
-        "peak: device peak bytes in use so far in this process. P4/P1: step time of P = 4 over "
-        "P = 1 at the same batch.\n\n"
-        "| P | batch | ms/step | samples/s | offset-samples/s | step memory GiB | peak GiB | P4/P1 |\n"
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n"
-    )
-    lines = []
+    table_rows = []
     for p, b, ms, sps, osps, need, peak in rows:
-        ratio = ms / by_key[(1, b)] if p != 1 and (1, b) in by_key else None
-        lines.append(
-            f"| {p} | {b} | {ms:.1f} | {sps:.1f} | {osps:.1f} | {need:.1f} | {peak:.1f} | "
-            + (f"{ratio:.2f} |" if ratio is not None else " |")
-        )
-    table = header + "\n".join(lines) + "\n"
-    print(table)
-    if args.results:
-        with open(args.results, "a") as file:
-            file.write(table)
-
+        ratio = f"{ms / by_key[(1, b)]:.2f}" if p != 1 and (1, b) in by_key else ""
+        table_rows.append([p, b, f"{ms:.1f}", f"{sps:.1f}", f"{osps:.1f}", f"{need:.1f}", f"{peak:.1f}", ratio])
+    publish(
+        f"Streaming-aligned training throughput, {model_label}, VLM frozen",
+        f"{provenance()}; 3 cameras, 200 text tokens, K=10, h=1; trained {trained / 1e6:.1f} M f32, "
+        f"frozen {frozen / 1e6:.1f} M bf16; median of {args.steps} steps. step memory: XLA memory "
+        "analysis (args + temps + outputs - aliased); peak: device peak bytes in use so far in this "
+        "process. P4/P1: step time of P = 4 over P = 1 at the same batch.",
+        markdown_table(
+            ["P:", "batch:", "ms/step:", "samples/s:", "offset-samples/s:", "step memory GiB:", "peak GiB:", "P4/P1:"],
+            table_rows,
+        ),
+        args.results,
+    )
 
 if __name__ == "__main__":
     main()

@@ -22,18 +22,17 @@ from __future__ import annotations
 
 import argparse
 import collections
-import datetime
 import re
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-from flax import nnx
-
 from bench_rolling import benchmark_model_config, random_observation
+from flax import nnx
+from report import markdown_table, provenance, publish
+
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS, set_attention, to_serving_layout
 from ravel_jax.rolling import RollingConfig, RollingPolicy
 
@@ -190,15 +189,6 @@ def count_launches(computations, name: str) -> collections.Counter:
     return counts
 
 
-def commit() -> str:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True, cwd=HERE
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--layout", choices=["serving", "stacked"], default="serving")
@@ -233,23 +223,16 @@ def main(argv=None) -> None:
 
     kinds = ["gemm", "fusion", "attention", "triton", "copy"]
     kinds += sorted({k for counts, _ in rows.values() for k in counts} - set(kinds))
-    header = (
-        f"\n### Kernel launches per call, pi0.5 size, bf16 ({args.layout} layout, {args.attention} attention)\n\n"
-        f"Compiled for {args.target.stem} without a GPU (count_kernels.py; no autotuning), "
-        f"{datetime.date.today().isoformat()}, commit {commit()}, jax {jax.__version__}; batch 1, "
-        "3 cameras, 200 text tokens, K=10, h=1.\n\n"
-        f"| function | kernels | {' | '.join(kinds)} |\n| --- | ---: | {' | '.join('---:' for _ in kinds)} |\n"
+    publish(
+        f"Kernel launches per call, pi0.5 size, bf16 ({args.layout} layout, {args.attention} attention)",
+        provenance(card=f"Compiled for {args.target.stem} without a GPU (count_kernels.py; no autotuning)")
+        + "; batch 1, 3 cameras, 200 text tokens, K=10, h=1.",
+        markdown_table(
+            ["function", "kernels:", *(f"{k}:" for k in kinds)],
+            [[name, sum(counts.values()), *(counts.get(k, 0) for k in kinds)] for name, (counts, _) in rows.items()],
+        ),
+        args.results,
     )
-    lines = [
-        f"| {name} | {sum(counts.values())} | {' | '.join(str(counts.get(k, 0)) for k in kinds)} |"
-        for name, (counts, _) in rows.items()
-    ]
-    table = header + "\n".join(lines) + "\n"
-    print(table)
-    if args.results:
-        with open(args.results, "a") as f:
-            f.write(table)
-
 
 if __name__ == "__main__":
     main()

@@ -42,14 +42,14 @@ case $part in
             --prefill-repeats 30 --results "$out/rolling.md"
         # SigLIP ran at about 63 TFLOP/s on the H200 (d356380): where do its 8.6 ms go?
         step profile_encode 50 profile_rolling.py --layout serving --function encode_context \
-            --steps 5 --top 40
+            --steps 5 --top 40 --results "$out/profile_encode.md"
         # cuDNN attention launches 247 kernels per step against 319 (count_kernels.py): is it faster?
         step rolling_cudnn 60 bench_rolling.py --layout serving --attention cudnn \
             --rows rolling_step,rolling_step_table --repeats 200 --results "$out/rolling_cudnn.md"
         ;;
     B)
         step profile_step 50 profile_rolling.py --layout serving --steps 10 --top 45 \
-            --hlo "$out/step_hlo.txt"
+            --hlo "$out/step_hlo.txt" --results "$out/profile_step.md"
         step variants 230 rolling_variants.py --rows rolling_step,rolling_step_table,encode_context,siglip_x3 \
             --repeats 200 --prefill-repeats 20 --timeout 75 --variant base=serving \
             --variant cudnn=serving/cudnn --variant pallas=serving/pallas \

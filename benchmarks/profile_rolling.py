@@ -21,9 +21,10 @@ import time
 
 import jax
 import jax.numpy as jnp
-from flax import nnx
-
 from bench_rolling import benchmark_model_config, random_observation, random_params
+from flax import nnx
+from report import markdown_table, provenance, publish
+
 from ravel_jax.rolling import RollingConfig, RollingPolicy, temporal_offset
 
 
@@ -70,6 +71,7 @@ def main(argv=None) -> None:
     parser.add_argument("--function", choices=["rolling_step", "encode_context"], default="rolling_step")
     parser.add_argument("--hlo", help="file to write the compiled function's optimised HLO to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
+    parser.add_argument("--results", help="Markdown file to append the tables to")
     args = parser.parse_args(argv)
 
     config = benchmark_model_config(horizon=10, text_tokens=200, small=args.small)
@@ -114,19 +116,28 @@ def main(argv=None) -> None:
         by_name[e["name"]][0] += 1
         by_name[e["name"]][1] += e["dur"]
     steps = args.steps
-    print(f"\n### {args.function} profile ({args.layout} layout)\n")
-    print(f"{jax.devices()[0].device_kind}; {steps} calls under jax.profiler.trace\n")
-    print("| per call | value |\n| --- | ---: |")
-    print(f"| wall ms (median) | {statistics.median(walls):.3f} |")
-    print(f"| host dispatch ms (median; the call's return, before the result) | {statistics.median(dispatches):.3f} |")
-    print(f"| GPU busy ms | {busy_time_us(events) / steps / 1e3:.3f} |")
-    print(f"| kernels | {len(events) / steps:.0f} |")
-    print(f"| mean kernel us | {sum(e['dur'] for e in events) / max(len(events), 1):.2f} |\n")
-    print("| kernel | per call | us per call |\n| --- | ---: | ---: |")
     top = sorted(by_name.items(), key=lambda kv: -kv[1][1])[: args.top]
-    for name, (count, dur) in top:
-        print(f"| {name[:80]} | {count / steps:.1f} | {dur / steps:.1f} |")
-
+    publish(
+        f"{args.function} profile ({args.layout} layout{', fixture size' if args.small else ''})",
+        f"{provenance()}; {steps} calls under jax.profiler.trace.",
+        [
+            markdown_table(
+                ["per call", "value:"],
+                [
+                    ["wall ms (median)", f"{statistics.median(walls):.3f}"],
+                    ["host dispatch ms (median; the call's return, before the result)", f"{statistics.median(dispatches):.3f}"],
+                    ["GPU busy ms", f"{busy_time_us(events) / steps / 1e3:.3f}"],
+                    ["kernels", f"{len(events) / steps:.0f}"],
+                    ["mean kernel us", f"{sum(e['dur'] for e in events) / max(len(events), 1):.2f}"],
+                ],
+            ),
+            markdown_table(
+                ["kernel", "per call:", "us per call:"],
+                [[name[:80], f"{count / steps:.1f}", f"{dur / steps:.1f}"] for name, (count, dur) in top],
+            ),
+        ],
+        args.results,
+    )
 
 if __name__ == "__main__":
     main()

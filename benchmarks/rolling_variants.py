@@ -1,7 +1,7 @@
 """Rolling-inference latency under several layouts, attentions and XLA flag sets, side by side.
 
 Each variant runs benchmarks/bench_rolling.py in its own process (XLA reads XLA_FLAGS once per
-process), appends its table to --results, and the summary printed last gives each row's median
+process), appends its table to --results, and the summary printed (and appended) last gives each row's median
 and P95 with the ratio to the first variant, the baseline measured in the same run.
 
 A variant is `label=layout[/attention][:FLAGS]`: layout stacked or serving, attention xla
@@ -18,6 +18,8 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+from report import markdown_table, provenance, publish
 
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 
@@ -75,20 +77,26 @@ def main(argv=None) -> None:
 
     base_label = variants[0][0]
     base = measured[base_label] if isinstance(measured[base_label], dict) else {}
-    print(f"\n| variant | layout | attention | row | median ms | P95 ms | ratio to {base_label} |")
-    print("| --- | --- | --- | --- | ---: | ---: | ---: |")
+    table_rows = []
     for label, layout, attention, flags in variants:
         result = measured[label]
         if isinstance(result, str):
-            print(f"| {label} | {layout} | {attention} | - | {result} | | |")
+            table_rows.append([label, layout, attention, flags, "-", result, "", ""])
             continue
         for row, stats in result.items():
             ratio = f"{stats['median'] / base[row]['median']:.3f}" if row in base else ""
-            print(
-                f"| {label} | {layout} | {attention} | {row} | {stats['median']:.3f} | "
-                f"{stats['p95']:.3f} | {ratio} |"
+            table_rows.append(
+                [label, layout, attention, flags, row, f"{stats['median']:.3f}", f"{stats['p95']:.3f}", ratio]
             )
-
+    publish(
+        f"Rolling-inference variants, ratios to {base_label}",
+        f"{provenance()}; each variant in its own process (rolling_variants.py), its own table above.",
+        markdown_table(
+            ["variant", "layout", "attention", "XLA flags", "row", "median ms:", "P95 ms:", f"ratio to {base_label}:"],
+            table_rows,
+        ),
+        args.results,
+    )
 
 if __name__ == "__main__":
     main()
