@@ -1,0 +1,128 @@
+"""The GPU benchmarks, run on the CPU at fixture size the way benchmarks/gpu_plan.sh calls them.
+
+Device leases are rare and short; a benchmark script that broke between two of them would waste
+one. These runs check that every flag the plan passes exists, that bench_rolling measures every
+row the plan asks for, and that each script's appended table has its rows and its baseline.
+"""
+
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+BENCHMARKS = REPO / "benchmarks"
+
+
+def run_script(script: str, *args: str, timeout: int = 600) -> str:
+    env = dict(
+        os.environ, JAX_PLATFORMS="cpu", RAVEL_COMMIT="test", PYTHONPATH=f"{REPO}{os.pathsep}{BENCHMARKS}"
+    )
+    proc = subprocess.run(
+        [sys.executable, str(BENCHMARKS / script), *args],
+        capture_output=True, text=True, env=env, cwd=BENCHMARKS, timeout=timeout,
+    )
+    assert proc.returncode == 0, f"{script} {' '.join(args)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return proc.stdout
+
+
+def plan_rows() -> str:
+    """gpu_plan.sh's $rows: the bench_rolling rows of its part A."""
+    rows = ""
+    for value in re.findall(r"^rows=(\S+)$", (BENCHMARKS / "gpu_plan.sh").read_text(), flags=re.M):
+        rows = value.replace("$rows", rows)
+    return rows
+
+
+def plan_steps() -> list[tuple[str, list[str]]]:
+    """(script, arguments) of every `step` in gpu_plan.sh, with $rows expanded."""
+    text = (BENCHMARKS / "gpu_plan.sh").read_text().replace("\\\n", " ")
+    steps = []
+    for line in text.splitlines():
+        words = shlex.split(line.replace("$rows", plan_rows()), comments=True)
+        if words[:1] == ["step"]:
+            steps.append((words[3], words[4:]))
+    return steps
+
+
+def tables(section_text: str) -> list[list[dict[str, str]]]:
+    """Every Markdown table in `section_text`, as lists of {column: cell}."""
+    found, rows, header = [], None, None
+    for line in section_text.splitlines() + [""]:
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if header is None:
+                header, rows = cells, []
+            elif not set("".join(cells)) <= set("-: "):
+                rows.append(dict(zip(header, cells, strict=True)))
+        elif header is not None:
+            found.append(rows)
+            header = None
+    return found
+
+
+def test_plan_passes_only_flags_its_scripts_take():
+    steps = plan_steps()
+    scripts = {script for script, _ in steps}
+    assert scripts == {"bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py"}
+    helps = {script: run_script(script, "--help") for script in scripts}
+    # rolling_variants hands the flags it does not take to bench_rolling.
+    helps["rolling_variants.py"] += helps["bench_rolling.py"]
+    measured = set(plan_rows().split(","))  # what the next test runs
+    for script, args in steps:
+        for flag in (a.split("=")[0] for a in args if a.startswith("--")):
+            assert re.search(rf"{re.escape(flag)}\b", helps[script]), f"gpu_plan.sh passes {flag} to {script}, which lacks it"
+        if "--rows" in args:
+            rows = set(args[args.index("--rows") + 1].split(","))
+            assert rows <= measured, f"gpu_plan.sh asks {script} for rows {sorted(rows - measured)} that no test runs"
+
+
+def test_bench_rolling_measures_every_row_the_plan_asks_for(tmp_path):
+    rows = plan_rows()
+    assert len(rows.split(",")) == 9
+    results = tmp_path / "RESULTS.md"
+    run_script(
+        "bench_rolling.py", "--small", "--layout", "serving", "--rows", rows, "--repeats", "2",
+        "--prefill-repeats", "1", "--results", str(results),
+    )
+    text = results.read_text()
+    assert "commit test" in text
+    (table,) = tables(text)
+    by_name = {row["what"]: row for row in table}
+    assert set(by_name) == set(rows.split(","))
+    assert by_name["sync_full_10"]["ratio"] == "1.000"
+    assert by_name["first_action_full"]["median ms"] == by_name["sync_full_10"]["median ms"]
+    assert all(float(row["median ms"]) > 0 for row in table)
+
+
+def test_bench_runtime_runs_both_designs(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    run_script(
+        "bench_runtime.py", "--small", "--ticks", "20", "--warmup", "5", "--control-hz", "20",
+        "--camera-hz", "20", "--pieces", "2", "--threads-pieces", "1", "--results", str(results),
+    )
+    (table,) = tables(results.read_text())
+    assert [row["design"] for row in table] == ["interleaved 2", "threads 1"]
+    for row in table:
+        assert float(row["rate Hz"]) > 0
+        assert int(row["contexts"]) > 0
+
+
+def test_rolling_variants_and_profile_report_their_tables(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    run_script(
+        "rolling_variants.py", "--variant", "base=stacked", "--variant", "serving=serving",
+        "--rows", "rolling_step", "--small", "--repeats", "3", "--prefill-repeats", "1",
+        "--results", str(results),
+    )
+    *variant_tables, summary = tables(results.read_text())
+    assert len(variant_tables) == 2
+    assert [(row["variant"], row["row"]) for row in summary] == [("base", "rolling_step"), ("serving", "rolling_step")]
+    assert summary[0]["ratio to base"] == "1.000"
+    assert float(summary[1]["ratio to base"]) > 0
+
+    run_script("profile_rolling.py", "--small", "--layout", "serving", "--steps", "2", "--results", str(results))
+    overview, _kernels = tables(results.read_text())[-2:]
+    assert float(next(row["value"] for row in overview if row["per call"] == "wall ms (median)")) > 0
