@@ -38,10 +38,10 @@ def plan_rows() -> str:
 
 def plan_steps() -> list[tuple[str, list[str]]]:
     """(script, arguments) of every `step` in gpu_plan.sh, with $rows expanded."""
-    text = (BENCHMARKS / "gpu_plan.sh").read_text().replace("\\\n", " ")
+    text = (BENCHMARKS / "gpu_plan.sh").read_text().replace("\\\n", " ").replace("$rows", plan_rows())
     steps = []
     for line in text.splitlines():
-        words = shlex.split(line.replace("$rows", plan_rows()), comments=True)
+        words = shlex.split(line, comments=True)
         if words[:1] == ["step"]:
             steps.append((words[3], words[4:]))
     return steps
