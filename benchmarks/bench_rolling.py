@@ -72,6 +72,11 @@ def benchmark_model_config(horizon: int, text_tokens: int, small: bool) -> Pi0Co
     )
 
 
+def size_label(small: bool) -> str:
+    """How a table names the model size: `benchmark_model_config`'s `small` or pi0.5's."""
+    return "fixture size (smoke run)" if small else "pi0.5 size, bf16"
+
+
 def random_observation(config: Pi0Config, seed: int) -> Observation:
     rng = np.random.default_rng(seed)
     size = config.vision.image_size
@@ -243,9 +248,8 @@ def main(argv=None) -> None:
             roofline = [f"{gflop:.1f}", f"{mb:.0f}", f"{roof:.3f}"]
         table_rows.append([name, f"{median:.3f}", f"{p95:.3f}", f"{worst:.3f}", ratio, *roofline])
     label = f", {args.label}" if args.label else ""
-    size = "fixture size (smoke run)" if args.small else "pi0.5 size, bf16"
     publish(
-        f"Rolling inference latency, {size} ({args.layout} layout, {args.attention} attention{label})",
+        f"Rolling inference latency, {size_label(args.small)} ({args.layout} layout, {args.attention} attention{label})",
         f"{provenance()}; batch 1, 3 cameras, {args.text_tokens} text tokens, K={args.slots}, "
         f"h={args.actions_per_slot}. Ratio: median over sync_full_10 (the full-denoising baseline, "
         f"measured in the same run). Roofline: XLA cost analysis at {PEAK_FLOPS / 1e12:.0f} TFLOP/s "

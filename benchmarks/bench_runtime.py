@@ -29,7 +29,7 @@ from __future__ import annotations
 import argparse
 
 import jax
-from bench_rolling import benchmark_model_config, random_observation, random_params
+from bench_rolling import benchmark_model_config, random_observation, random_params, size_label
 from flax import nnx
 from report import markdown_table, provenance, publish
 
@@ -121,10 +121,9 @@ def main(argv=None) -> None:
         costs = kernels.unit_costs and tuple(f"{c * 1e3:.3f} ms" for c in kernels.unit_costs)
         print(f"{name} [{split}; unit costs {costs}]: {summary}, skipped {skipped}, contexts {contexts}", flush=True)
 
-    size = "fixture size (smoke run)" if args.small else "pi0.5 size, bf16"
     publish(
-        f"Async runtime, threads vs interleaved, {size}, {args.layout} layout, {args.attention} "
-        f"attention, {args.modulation} modulation, pieces cut by {args.balance} cost",
+        f"Async runtime, threads vs interleaved, {size_label(args.small)}, {args.layout} layout, "
+        f"{args.attention} attention, {args.modulation} modulation, pieces cut by {args.balance} cost",
         f"{provenance()}; {args.ticks} ticks at {args.control_hz:g} Hz, camera {args.camera_hz:g} Hz, "
         f"batch 1, 3 cameras, {model_config.max_token_len} text tokens, K={rolling_config.num_slots}, "
         f"h={rolling_config.actions_per_slot}. Age: dispatch minus source-observation receipt. "

@@ -21,7 +21,7 @@ import time
 
 import jax
 import jax.numpy as jnp
-from bench_rolling import benchmark_model_config, random_observation, random_params
+from bench_rolling import benchmark_model_config, random_observation, random_params, size_label
 from flax import nnx
 from report import markdown_table, provenance, publish
 
@@ -118,7 +118,7 @@ def main(argv=None) -> None:
     steps = args.steps
     top = sorted(by_name.items(), key=lambda kv: -kv[1][1])[: args.top]
     publish(
-        f"{args.function} profile ({args.layout} layout{', fixture size' if args.small else ''})",
+        f"{args.function} profile, {size_label(args.small)} ({args.layout} layout)",
         f"{provenance()}; {steps} calls under jax.profiler.trace.",
         [
             markdown_table(
