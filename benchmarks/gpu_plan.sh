@@ -50,6 +50,8 @@ case $part in
     B)
         step profile_step 50 profile_rolling.py --layout serving --steps 10 --top 45 \
             --hlo "$out/step_hlo.txt" --results "$out/profile_step.md"
+        step profile_step_cudnn 40 profile_rolling.py --layout serving --attention cudnn --steps 10 \
+            --top 30 --results "$out/profile_step_cudnn.md"
         step variants 230 rolling_variants.py --rows rolling_step,rolling_step_table,encode_context,siglip_x3 \
             --repeats 200 --prefill-repeats 20 --timeout 75 --variant base=serving \
             --variant cudnn=serving/cudnn --variant pallas=serving/pallas \

@@ -25,6 +25,7 @@ from bench_rolling import benchmark_model_config, random_observation, random_par
 from flax import nnx
 from report import markdown_table, provenance, publish
 
+from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.rolling import RollingConfig, RollingPolicy, temporal_offset
 
 
@@ -69,6 +70,7 @@ def main(argv=None) -> None:
     parser.add_argument("--top", type=int, default=12)
     parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
     parser.add_argument("--function", choices=["rolling_step", "encode_context"], default="rolling_step")
+    parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla")
     parser.add_argument("--hlo", help="file to write the compiled function's optimised HLO to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--results", help="Markdown file to append the tables to")
@@ -76,7 +78,7 @@ def main(argv=None) -> None:
 
     config = benchmark_model_config(horizon=10, text_tokens=200, small=args.small)
     graphdef, params = random_params(config, seed=0)
-    policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), args.layout)
+    policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), args.layout, args.attention)
     obs = random_observation(config, 1)
     context = jax.block_until_ready(policy.encode_context(policy.params, obs))
     delta = temporal_offset(jnp.array([3]), 10)
@@ -118,7 +120,7 @@ def main(argv=None) -> None:
     steps = args.steps
     top = sorted(by_name.items(), key=lambda kv: -kv[1][1])[: args.top]
     publish(
-        f"{args.function} profile, {size_label(args.small)} ({args.layout} layout)",
+        f"{args.function} profile, {size_label(args.small)} ({args.layout} layout, {args.attention} attention)",
         f"{provenance()}; {steps} calls under jax.profiler.trace.",
         [
             markdown_table(
