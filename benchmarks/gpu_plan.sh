@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # The GPU benchmarks of the open issues, in priority order, for one device lease of at most
 # 600 s per command: part A is issue 7's runtime table (interleaved first), issue 3's latency
-# table, the prefill's profile and the cuDNN step; part B the step's profile and the variants.
+# table, the prefill's profile and the cuDNN step; part B the step's profiles and the variants
+# (attention, GEMM backend); part C issue 7's runtime with table modulation.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|L|S
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|L|S
 #
 # L is part A cut to fit a lease of about 400 s (what is left after refused starts), S issue 3's
 # goal rows alone for about 250 s.
@@ -13,8 +14,8 @@
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|L|S}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|L|S}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|L|S}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|L|S}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -52,10 +53,15 @@ case $part in
             --hlo "$out/step_hlo.txt" --results "$out/profile_step.md"
         step profile_step_cudnn 40 profile_rolling.py --layout serving --attention cudnn --steps 10 \
             --top 30 --results "$out/profile_step_cudnn.md"
-        step variants 230 rolling_variants.py --rows rolling_step,rolling_step_table,encode_context,siglip_x3 \
+        # The weight GEMMs at M = 10 tokens took about 0.5 of the step's 0.9 ms on the H200
+        # (d356380), near 1.2 TB/s: does cuBLAS (no Triton GEMMs) read the weights faster?
+        step variants 310 rolling_variants.py --rows rolling_step,rolling_step_table,encode_context,siglip_x3 \
             --repeats 200 --prefill-repeats 20 --timeout 75 --variant base=serving \
-            --variant cudnn=serving/cudnn --variant pallas=serving/pallas \
+            --variant cudnn=serving/cudnn --variant cublas=serving:--xla_gpu_enable_triton_gemm=false \
+            --variant cudnn_cublas=serving/cudnn:--xla_gpu_enable_triton_gemm=false \
             --results "$out/variants.md"
+        ;;
+    C)  # issue 7's runtime with table modulation and three pieces of threads, after A and B
         step runtime_table 250 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
@@ -74,7 +80,7 @@ case $part in
             --repeats 200 --prefill-repeats 20 --results "$out/rolling.md"
         ;;
     *)
-        echo "part must be A, B, L or S, got $part" >&2
+        echo "part must be A, B, C, L or S, got $part" >&2
         exit 2
         ;;
 esac

@@ -79,6 +79,22 @@ def test_plan_passes_only_flags_its_scripts_take():
             assert rows <= measured, f"gpu_plan.sh asks {script} for rows {sorted(rows - measured)} that no test runs"
 
 
+def test_plan_variants_parse_and_their_xla_flags_exist():
+    sys.path.insert(0, str(BENCHMARKS))
+    from rolling_variants import parse_variant
+
+    variants = [args[i + 1] for script, args in plan_steps() for i, a in enumerate(args) if a == "--variant"]
+    assert len(variants) >= 4
+    for text in variants:
+        _label, _layout, _attention, flags = parse_variant(text)
+        if flags:  # XLA aborts on an unknown flag on any platform, so the CPU checks the spelling
+            proc = subprocess.run(
+                [sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"],
+                capture_output=True, text=True, env=dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags),
+            )
+            assert proc.returncode == 0, f"variant {text!r}: {proc.stderr[-500:]}"
+
+
 def test_bench_rolling_measures_every_row_the_plan_asks_for(tmp_path):
     rows = plan_rows()
     assert len(rows.split(",")) == 9
