@@ -14,6 +14,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 BENCHMARKS = REPO / "benchmarks"
+sys.path.insert(0, str(BENCHMARKS))
+from rolling_variants import parse_variant  # noqa: E402
 
 
 def run_script(script: str, *args: str, timeout: int = 600) -> str:
@@ -80,9 +82,6 @@ def test_plan_passes_only_flags_its_scripts_take():
 
 
 def test_plan_variants_parse_and_their_xla_flags_exist():
-    sys.path.insert(0, str(BENCHMARKS))
-    from rolling_variants import parse_variant
-
     variants = [args[i + 1] for script, args in plan_steps() for i, a in enumerate(args) if a == "--variant"]
     assert len(variants) >= 4
     for text in variants:
