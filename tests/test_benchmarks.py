@@ -84,8 +84,8 @@ def test_plan_passes_only_flags_its_scripts_take():
 def test_plan_variants_parse_and_their_xla_flags_exist():
     variants = [args[i + 1] for script, args in plan_steps() for i, a in enumerate(args) if a == "--variant"]
     assert len(variants) >= 4
-    for text in variants:
-        _label, _layout, _attention, flags = parse_variant(text)
+    flag_sets = {parse_variant(text)[3]: text for text in variants}  # each distinct set checked once
+    for flags, text in flag_sets.items():
         if flags:  # XLA aborts on an unknown flag on any platform, so the CPU checks the spelling
             proc = subprocess.run(
                 [sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"],
