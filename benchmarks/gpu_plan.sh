@@ -1,15 +1,16 @@
 #!/usr/bin/env bash
 # The GPU benchmarks of the open issues, in priority order, for one device lease of at most
-# 600 s per command: part A is issue 7's runtime table (interleaved first), issue 3's latency
-# table, the prefill's profile and the cuDNN step; part B the step's profiles and the variants
-# (attention, GEMM backend); part C issue 7's runtime with table modulation.
+# 600 s per command: part A is issue 3 (the only open issue): its latency table, the step's
+# profiles with xla and cuDNN attention and the variants (attention, GEMM backend); part B issue
+# 7's runtime table (interleaved first) and the prefill's profile; part C issue 7's runtime with
+# table modulation.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
 #
 #   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|L|S
 #
-# L is part A cut to fit a lease of about 400 s (what is left after refused starts), S issue 3's
-# goal rows alone for about 250 s.
+# L is issue 3's and issue 7's tables, in that order, cut to fit a lease of about 400 s (what is left after
+# refused starts), S issue 3's goal rows alone for about 250 s.
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
@@ -37,20 +38,12 @@ rows=$rows,first_action_rolling,first_action_full,siglip_x3,llm_prefill
 case $part in
     A)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
-            --pieces 2 --threads-pieces 1 --results "$out/runtime.md"
         step rolling 165 bench_rolling.py --layout serving --rows "$rows" --repeats 200 \
             --prefill-repeats 30 --results "$out/rolling.md"
-        # SigLIP ran at about 63 TFLOP/s on the H200 (d356380): where do its 8.6 ms go?
-        step profile_encode 50 profile_rolling.py --layout serving --function encode_context \
-            --steps 5 --top 40 --results "$out/profile_encode.md"
-        # cuDNN attention launches 247 kernels per step against 319 (count_kernels.py): is it faster?
-        step rolling_cudnn 60 bench_rolling.py --layout serving --attention cudnn \
-            --rows rolling_step,rolling_step_table --repeats 200 --results "$out/rolling_cudnn.md"
-        ;;
-    B)
         step profile_step 50 profile_rolling.py --layout serving --steps 10 --top 45 \
             --hlo "$out/step_hlo.txt" --results "$out/profile_step.md"
+        # cuDNN attention launches 247 kernels per step against 319 (count_kernels.py): where does
+        # its time go?
         step profile_step_cudnn 40 profile_rolling.py --layout serving --attention cudnn --steps 10 \
             --top 30 --results "$out/profile_step_cudnn.md"
         # The weight GEMMs at M = 10 tokens took about 0.5 of the step's 0.9 ms on the H200
@@ -61,17 +54,25 @@ case $part in
             --variant cudnn_cublas=serving/cudnn:--xla_gpu_enable_triton_gemm=false \
             --results "$out/variants.md"
         ;;
-    C)  # issue 7's runtime with table modulation and three pieces of threads, after A and B
+    B)
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
+            --pieces 2 --threads-pieces 1 --results "$out/runtime.md"
+        # SigLIP ran at about 63 TFLOP/s on the H200 (d356380): where do its 8.6 ms go?
+        step profile_encode 50 profile_rolling.py --layout serving --function encode_context \
+            --steps 5 --top 40 --results "$out/profile_encode.md"
+        ;;
+    C)  # issue 7's runtime with table modulation and three pieces of threads, after B
         step runtime_table 250 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
-    L)  # part A's two tables for a lease of about 400 s: one design each, fewer rows
+    L)  # the latency and runtime tables for a lease of about 400 s: fewer rows
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step runtime 240 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
-            --pieces 2 --threads-pieces 1 --results "$out/runtime.md"
         step rolling 150 bench_rolling.py --layout serving \
             --rows rolling_step,rolling_step_table,encode_context,sync_full_10,sync_rolling_10,first_action_rolling,siglip_x3,llm_prefill \
             --repeats 200 --prefill-repeats 20 --results "$out/rolling.md"
+        step runtime 240 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
+            --pieces 2 --threads-pieces 1 --results "$out/runtime.md"
         ;;
     S)  # issue 3's goal rows alone, for a lease of about 250 s
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
