@@ -45,7 +45,7 @@ def _inputs(config, seed, image_size=48):
     e = config.expert
     cache_shape = (e.depth, BATCH, PREFIX, e.num_kv_heads, e.head_dim)
     context = PrefixContext(
-        KVCache(*(jnp.asarray(rng.standard_normal(cache_shape), dtype) for _ in range(2))),
+        KVCache.stack(*(jnp.asarray(rng.standard_normal(cache_shape), dtype) for _ in range(2))),
         jnp.asarray(np.arange(PREFIX)[None] < np.array([[PREFIX], [PREFIX - 3]])),
     )
     x_t = jnp.asarray(rng.standard_normal((BATCH, config.action_horizon, config.action_dim)), jnp.float32)

@@ -9,6 +9,7 @@ from flax import nnx
 from ravel_jax.checkpoints.openpi import read_params
 from ravel_jax.config import Pi0Config, fixture_config
 from ravel_jax.errors import CheckpointError, CheckpointMismatchError
+from ravel_jax.models.gemma import KVCache
 from ravel_jax.models.pi0 import model_from_params, param_shapes
 from ravel_jax.observation import Observation
 
@@ -131,6 +132,19 @@ def test_bf16_params_as_openpi_serves(fixture_dir, reference):
     np.testing.assert_allclose(
         np.asarray(actions), reference["policy_bf16params_actions_10steps"], rtol=0, atol=BF16_TOL
     )
+
+
+def test_kv_cache_stacks_keys_then_values_with_or_without_a_layer_axis():
+    # k, v [*L, B, S, K, H] with distinct values, so that any mix-up of the stacked axis shows.
+    for lead in [(3,), ()]:
+        shape = (*lead, 2, 5, 1, 4)
+        k = jnp.arange(np.prod(shape), dtype=jnp.float32).reshape(shape)
+        v = -1 - k
+        cache = KVCache.stack(k, v)
+        assert cache.kv.shape == (*lead, 2, 2, 5, 1, 4)
+        np.testing.assert_array_equal(cache.k, k)
+        np.testing.assert_array_equal(cache.v, v)
+        np.testing.assert_array_equal(cache.kv[..., 0, :, :, :], k)
 
 
 def test_per_token_time_equals_per_sample_time(params_f32, reference):

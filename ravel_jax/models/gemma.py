@@ -14,7 +14,8 @@ the conditioning, which may be one vector per sequence [B, C] or one per token [
 (split halves, base 10000) in float32 before caching k; q scaled by H^-0.5 after RoPE; logits in
 float32, masked with -2.3819763e38, softmax in float32, probabilities cast back.
 
-The KV cache is `KVCache(k, v)`, each [L, B, S, K, H] in the activation dtype, k after RoPE.
+The KV cache is `KVCache(kv)`, keys and values stacked in one array [L, B, 2, S, K, H] in the
+activation dtype, k after RoPE.
 """
 
 from __future__ import annotations
@@ -38,10 +39,30 @@ ROPE_MAX_WAVELENGTH = 10_000
 
 
 class KVCache(NamedTuple):
-    """Prefix keys and values of every layer: k, v [L, B, S, K, H]; k is stored after RoPE."""
+    """Keys and values stacked: kv [*L, B, 2, S, K, H] (index 0 of the 2: k, after RoPE; 1: v),
+    with a leading layer axis L for a whole stack and none inside one layer.
 
-    k: Array
-    v: Array
+    One array rather than two because a cached call joins its own keys and values to the cache,
+    and XLA joins a stacked pair in one kernel (a multi-output fusion whose halves cuDNN reads as
+    they are), where two arrays take two kernels: 18 launches per rolling step at pi0.5 size.
+    """
+
+    kv: Array
+
+    @classmethod
+    def stack(cls, k: Array, v: Array) -> "KVCache":
+        """The cache of k, v [*L, B, S, K, H]."""
+        return cls(jnp.stack([k, v], axis=-4))
+
+    @property
+    def k(self) -> Array:
+        """[*L, B, S, K, H], after RoPE."""
+        return self.kv[..., 0, :, :, :]
+
+    @property
+    def v(self) -> Array:
+        """[*L, B, S, K, H]."""
+        return self.kv[..., 1, :, :, :]
 
 
 class Modulation(NamedTuple):
@@ -220,7 +241,7 @@ class Attention(nnx.Module):
         q = q * jnp.asarray(self.head_dim**-0.5, q.dtype)
         k = apply_rope(jnp.concatenate(ks, axis=1), positions)
         v = jnp.concatenate(vs, axis=1)
-        new_kv = KVCache(k, v)
+        new_kv = KVCache.stack(k, v)
         b, t, n, h = q.shape
         if cache is not None and self.implementation == "pallas":
             # One kernel reads the cache in place (the prefill keeps XLA's einsums).
@@ -230,8 +251,8 @@ class Attention(nnx.Module):
             )
             return self._outputs(xs, encoded), new_kv
         if cache is not None:
-            k = jnp.concatenate([cache.k.astype(k.dtype), k], axis=1)
-            v = jnp.concatenate([cache.v.astype(v.dtype), v], axis=1)
+            joined = KVCache(jnp.concatenate([cache.kv.astype(k.dtype), new_kv.kv], axis=-3))
+            k, v = joined.k, joined.v
 
         if mask.shape != (b, t, k.shape[1]):
             raise ValueError(f"attention mask: expected {(b, t, k.shape[1])}, found {mask.shape}")

@@ -41,7 +41,7 @@ Array = jax.Array
 class PrefixContext:
     """The VLM context of one observation: what the action expert attends to.
 
-    kv_cache: KVCache, k and v [L, B, P, K, Hd] in the activation dtype (k after RoPE).
+    kv_cache: KVCache, kv [L, B, 2, P, K, Hd] in the activation dtype (k, after RoPE, then v).
     prefix_mask: [B, P] bool, which prefix tokens are valid.
     """
 

@@ -93,13 +93,13 @@ class PrefillCarry:
     tokens: [B, P, D] the prefix stream in the LLM's dtype: embedded tokens until the first
       layer piece, then the residual after the last layer run.
     input_mask: [B, P] bool, valid prefix tokens.
-    k, v: [L, B, P, K, Hd] the caches of the layers run so far (zeros elsewhere).
+    kv: [L, B, 2, P, K, Hd] the keys and values of the layers run so far (zeros elsewhere;
+      `KVCache`'s layout).
     """
 
     tokens: Array
     input_mask: Array
-    k: Array
-    v: Array
+    kv: Array
 
 
 def start_carry(model: Pi0, obs) -> PrefillCarry:
@@ -116,9 +116,8 @@ def start_carry(model: Pi0, obs) -> PrefillCarry:
     masks = [jnp.repeat(obs.image_masks[key][:, None], n, axis=1) for key in config.image_keys]
     input_mask = jnp.concatenate([*masks, obs.tokenized_prompt_mask], axis=1)
     g = config.vlm
-    cache_shape = (g.depth, batch, tokens.shape[1], g.num_kv_heads, g.head_dim)
-    zeros = jnp.zeros(cache_shape, llm.dtype)
-    return PrefillCarry(tokens, input_mask, zeros, zeros)
+    cache_shape = (g.depth, batch, 2, tokens.shape[1], g.num_kv_heads, g.head_dim)
+    return PrefillCarry(tokens, input_mask, jnp.zeros(cache_shape, llm.dtype))
 
 
 def run_piece(model: Pi0, piece: Piece, carry: PrefillCarry, obs) -> PrefillCarry:
@@ -134,7 +133,7 @@ def run_piece(model: Pi0, piece: Piece, carry: PrefillCarry, obs) -> PrefillCarr
             tokens = jax.lax.dynamic_update_slice_in_dim(
                 tokens, image_tokens.astype(llm.dtype), offset, axis=1
             )
-    k, v = carry.k, carry.v
+    kv = carry.kv
     if piece.layers is not None:
         start, stop = piece.layers
         input_mask = carry.input_mask
@@ -144,12 +143,11 @@ def run_piece(model: Pi0, piece: Piece, carry: PrefillCarry, obs) -> PrefillCarr
         def body(layer, xs, _):
             return layer(xs, positions, mask, [None, None], None)
 
-        (tokens, _), kv = scan_layer_range(llm.layers, body, [tokens, None], None, start, stop)
-        k = jax.lax.dynamic_update_slice_in_dim(k, kv.k, start, axis=0)
-        v = jax.lax.dynamic_update_slice_in_dim(v, kv.v, start, axis=0)
-    return PrefillCarry(tokens, carry.input_mask, k, v)
+        (tokens, _), piece_kv = scan_layer_range(llm.layers, body, [tokens, None], None, start, stop)
+        kv = jax.lax.dynamic_update_slice_in_dim(kv, piece_kv.kv, start, axis=0)
+    return PrefillCarry(tokens, carry.input_mask, kv)
 
 
 def finish(carry: PrefillCarry) -> PrefixContext:
     """The context of a carry whose every piece has run."""
-    return PrefixContext(kv_cache=KVCache(carry.k, carry.v), prefix_mask=carry.input_mask)
+    return PrefixContext(kv_cache=KVCache(carry.kv), prefix_mask=carry.input_mask)
