@@ -9,8 +9,8 @@
 #
 #   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|L|S
 #
-# L is issue 3's and issue 7's tables, in that order, cut to fit a lease of about 400 s (what is left after
-# refused starts), S issue 3's goal rows alone for about 250 s.
+# L is part A cut to fit a lease of about 420 s (what is left after refused starts), S issue 3's
+# goal rows alone for about 250 s.
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
@@ -66,13 +66,17 @@ case $part in
         step runtime_table 250 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
-    L)  # the latency and runtime tables for a lease of about 400 s: fewer rows
+    L)  # part A cut to fit a lease of about 420 s: fewer rows, no xla profile, two variants
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step rolling 150 bench_rolling.py --layout serving \
             --rows rolling_step,rolling_step_table,encode_context,sync_full_10,sync_rolling_10,first_action_rolling,siglip_x3,llm_prefill \
             --repeats 200 --prefill-repeats 20 --results "$out/rolling.md"
-        step runtime 240 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
-            --pieces 2 --threads-pieces 1 --results "$out/runtime.md"
+        step profile_step_cudnn 40 profile_rolling.py --layout serving --attention cudnn --steps 10 \
+            --top 30 --results "$out/profile_step_cudnn.md"
+        step variants 220 rolling_variants.py --rows rolling_step,rolling_step_table,encode_context \
+            --repeats 200 --prefill-repeats 20 --timeout 70 --variant base=serving \
+            --variant cudnn=serving/cudnn --variant cudnn_cublas=serving/cudnn:--xla_gpu_enable_triton_gemm=false \
+            --results "$out/variants.md"
         ;;
     S)  # issue 3's goal rows alone, for a lease of about 250 s
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
