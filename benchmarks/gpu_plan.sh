@@ -10,7 +10,7 @@
 #   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|L|S
 #
 # L is part A cut to fit a lease of about 420 s (what is left after refused starts), S issue 3's
-# goal rows alone for about 250 s.
+# goal rows and the cuDNN step for about 250 s.
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
@@ -78,11 +78,13 @@ case $part in
             --variant cudnn=serving/cudnn --variant cudnn_cublas=serving/cudnn:--xla_gpu_enable_triton_gemm=false \
             --results "$out/variants.md"
         ;;
-    S)  # issue 3's goal rows alone, for a lease of about 250 s
+    S)  # issue 3's goal rows and the cuDNN step, for a lease of about 250 s
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step rolling 170 bench_rolling.py --layout serving \
             --rows rolling_step,encode_context,sync_full_10,siglip_x3,llm_prefill \
             --repeats 200 --prefill-repeats 20 --results "$out/rolling.md"
+        step rolling_cudnn 60 bench_rolling.py --layout serving --attention cudnn \
+            --rows rolling_step,rolling_step_table --repeats 200 --results "$out/rolling_cudnn.md"
         ;;
     *)
         echo "part must be A, B, C, L or S, got $part" >&2
