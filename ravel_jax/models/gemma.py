@@ -44,7 +44,8 @@ class KVCache(NamedTuple):
 
     One array rather than two because a cached call joins its own keys and values to the cache,
     and XLA joins a stacked pair in one kernel (a multi-output fusion whose halves cuDNN reads as
-    they are), where two arrays take two kernels: 18 launches per rolling step at pi0.5 size.
+    they are), where two arrays take two kernels: 18 launches fewer per rolling step at pi0.5
+    size with cuDNN attention (benchmarks/RESULTS.md).
     """
 
     kv: Array
