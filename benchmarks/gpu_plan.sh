@@ -42,7 +42,7 @@ case $part in
             --prefill-repeats 30 --results "$out/rolling.md"
         step profile_step 50 profile_rolling.py --layout serving --steps 10 --top 45 \
             --hlo "$out/step_hlo.txt" --results "$out/profile_step.md"
-        # cuDNN attention launches 247 kernels per step against 319 (count_kernels.py): where does
+        # cuDNN attention launches 229 kernels per step against 319 (count_kernels.py): where does
         # its time go?
         step profile_step_cudnn 40 profile_rolling.py --layout serving --attention cudnn --steps 10 \
             --top 30 --results "$out/profile_step_cudnn.md"
