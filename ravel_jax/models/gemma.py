@@ -251,9 +251,15 @@ class Attention(nnx.Module):
                 interpret=self.interpret,
             )
             return self._outputs(xs, encoded), new_kv
-        if cache is not None:
+        if cache is not None and self.implementation == "cudnn":
+            # One fusion joins both halves, and cuDNN reads them where it wrote them.
             joined = KVCache(jnp.concatenate([cache.kv.astype(k.dtype), new_kv.kv], axis=-3))
             k, v = joined.k, joined.v
+        elif cache is not None:
+            # The einsums pad v apart from k, so a joint join saves nothing here; joined apart,
+            # a cache made in the same program (the synchronous chunks) is never stacked.
+            k = jnp.concatenate([cache.k.astype(k.dtype), k], axis=1)
+            v = jnp.concatenate([cache.v.astype(v.dtype), v], axis=1)
 
         if mask.shape != (b, t, k.shape[1]):
             raise ValueError(f"attention mask: expected {(b, t, k.shape[1])}, found {mask.shape}")
