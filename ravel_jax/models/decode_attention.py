@@ -31,7 +31,7 @@ Array = jax.Array
 
 ROWS = 16  # query rows per program; Triton's smallest dot tile
 KEYS = 64  # cached keys per step of a program's walk
-MASKED = -2.3819763e38  # openpi's mask value, finite so that a fully masked block stays finite
+MASK_VALUE = -2.3819763e38  # openpi's mask value, finite so that a fully masked block stays finite
 
 
 def _round_up(n: int, m: int) -> int:
@@ -42,7 +42,7 @@ def _kernel(q_ref, kc_ref, vc_ref, kn_ref, vn_ref, bias_ref, out_ref, *, cache_l
     """One program: rows [16 r, 16 r + 16) of KV head k of batch b.
 
     q_ref [B, K, R, H]; kc_ref, vc_ref [B, P, K, H]; kn_ref, vn_ref [B, Tn, K, H];
-    bias_ref [B, R, P + Tn] float32 (0 where a row may attend, MASKED elsewhere);
+    bias_ref [B, R, P + Tn] float32 (0 where a row may attend, MASK_VALUE elsewhere);
     out_ref [B, K, R, H].
     """
     b, k, r = pl.program_id(0), pl.program_id(1), pl.program_id(2)
@@ -67,11 +67,11 @@ def _kernel(q_ref, kc_ref, vc_ref, kn_ref, vn_ref, bias_ref, out_ref, *, cache_l
         bias = bias_ref[b, rows, span]
         # The last block starts early; the keys before j * block belong to block j - 1.
         fresh = (start + jnp.arange(block)) >= j * block
-        bias = jnp.where(fresh[None, :], bias, MASKED)
+        bias = jnp.where(fresh[None, :], bias, MASK_VALUE)
         return attend(carry, kc_ref[b, span, k, :], vc_ref[b, span, k, :], bias)
 
     carry = (
-        jnp.full((ROWS,), MASKED, jnp.float32),
+        jnp.full((ROWS,), MASK_VALUE, jnp.float32),
         jnp.zeros((ROWS,), jnp.float32),
         jnp.zeros((ROWS, head_dim), jnp.float32),
     )
@@ -125,10 +125,10 @@ def decode_attention(
     pad_new = ((0, 0), (0, new_padded - t), (0, 0), (0, 0))
     k_new, v_new = jnp.pad(k_new, pad_new), jnp.pad(v_new, pad_new)
     # bias [B, R, P + Tn]: each query's mask row, repeated for its G heads; padding masked.
-    bias = jnp.where(mask, 0.0, MASKED).astype(jnp.float32)
-    bias = jnp.pad(bias, ((0, 0), (0, 0), (0, new_padded - t)), constant_values=MASKED)
+    bias = jnp.where(mask, 0.0, MASK_VALUE).astype(jnp.float32)
+    bias = jnp.pad(bias, ((0, 0), (0, 0), (0, new_padded - t)), constant_values=MASK_VALUE)
     bias = jnp.repeat(bias, groups, axis=1)
-    bias = jnp.pad(bias, ((0, 0), (0, rows_padded - rows), (0, 0)), constant_values=MASKED)
+    bias = jnp.pad(bias, ((0, 0), (0, rows_padded - rows), (0, 0)), constant_values=MASK_VALUE)
 
     out = pl.pallas_call(
         functools.partial(_kernel, cache_len=cache_len, block=block),

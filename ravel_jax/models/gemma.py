@@ -28,13 +28,12 @@ import numpy as np
 from flax import nnx
 
 from ravel_jax.config import GemmaConfig
-from ravel_jax.models.decode_attention import decode_attention
+from ravel_jax.models.decode_attention import MASK_VALUE, decode_attention
 from ravel_jax.models.linear import Dense, lecun_normal, zeros
 from ravel_jax.models.scan import scan_layer_range, scan_layers
 
 Array = jax.Array
 RMS_EPS = 1e-6
-MASK_VALUE = -2.3819763e38
 ROPE_MAX_WAVELENGTH = 10_000
 
 
