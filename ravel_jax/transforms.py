@@ -211,7 +211,19 @@ class PolicyTransforms:
         return actions[..., : self.robot_action_dim]
 
     def actions_in(self, raw_actions) -> np.ndarray:
-        """Training targets: raw action chunks [..., H, d] -> float32 [..., H, action_dim]."""
+        """Training targets: raw action chunks [..., H, d] -> float32 [..., H, action_dim].
+
+        Absolute targets only: openpi's delta actions are not built here, so transforms with a
+        `delta_action_mask` raise rather than train targets that `actions_out` would then shift
+        by the state. RAVEL's relative targets are `StreamingSampler(relative_dims=...)`'s.
+        """
+        if self.delta_action_mask is not None:
+            raise ValueError(
+                "actions_in: training targets with openpi delta actions (delta_action_mask) are "
+                "not supported; build the transforms without delta_action_mask for absolute "
+                "targets, or pass relative_dims to StreamingSampler for relative ones "
+                "(paper appendix A)"
+            )
         raw_actions = np.asarray(raw_actions)
         actions = normalize(
             raw_actions, self.norm_stats["actions"], use_quantiles=self.use_quantiles

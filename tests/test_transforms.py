@@ -165,3 +165,11 @@ def test_delta_actions_come_back_absolute_against_the_raw_state(transforms, refe
         delta.actions_out(reference["actions"], raw_state[0])
     with pytest.raises(ValueError, match="delta_action_mask has 9 entries but the state has 8 dims"):
         dataclasses.replace(transforms, delta_action_mask=(True,) * 9)
+
+
+def test_training_targets_refuse_delta_actions(transforms, reference):
+    """actions_in builds absolute targets only: with a delta mask it must not train targets that
+    actions_out would shift by the state."""
+    delta = dataclasses.replace(transforms, delta_action_mask=parse_delta_action_mask("3,-1,2"))
+    with pytest.raises(ValueError, match=r"actions_in: .*delta actions \(delta_action_mask\)"):
+        delta.actions_in(reference["raw_actions"])
