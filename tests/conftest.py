@@ -2,6 +2,8 @@
 
 import os
 import pathlib
+import shutil
+import tempfile
 
 import numpy as np
 import pytest
@@ -9,6 +11,24 @@ import pytest
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 FIXTURES = pathlib.Path(os.environ.get("RAVEL_FIXTURES", REPO_ROOT.parent / "shared" / "fixtures"))
 PI05_DUMMY = FIXTURES / "openpi_pi05_dummy"
+
+
+def pytest_configure(config):
+    """One XLA compilation cache for the run, which the benchmark and training subprocesses
+    inherit: many tests compile the same expert rollouts and fixture-size functions in other
+    processes or closures, and on CI's two cores compiling is most of the suite's time. The
+    cache starts empty and is removed at the end, so every run compiles everything once; set
+    JAX_COMPILATION_CACHE_DIR to keep one across runs instead."""
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        config._ravel_xla_cache = tempfile.mkdtemp(prefix="ravel_xla_cache_")
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = config._ravel_xla_cache
+        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+
+def pytest_unconfigure(config):
+    cache = getattr(config, "_ravel_xla_cache", None)
+    if cache is not None:
+        shutil.rmtree(cache, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

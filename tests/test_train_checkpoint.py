@@ -48,14 +48,8 @@ np.savez(os.path.join(out, "final.npz"), step=int(state.step), **{k: np.asarray(
 
 
 def _run(out, kill_at):
-    # The three runs share a persistent compilation cache: one compile of the step, not three.
-    cache = out.parent / "jax_cache"
-    env = dict(
-        os.environ,
-        JAX_PLATFORMS="cpu",
-        JAX_COMPILATION_CACHE_DIR=str(cache),
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-    )
+    # The three runs share the suite's compilation cache (conftest.py): one compile of the step.
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
     return subprocess.run(
         [sys.executable, "-c", WORKER, str(out), str(kill_at)], env=env, capture_output=True, text=True, timeout=300
     )
