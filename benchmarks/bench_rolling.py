@@ -18,8 +18,10 @@ Timed (host clock around each call, `block_until_ready`, after warm-up):
                           as one batch, as the prefill runs it)
 
 For every compiled function the XLA cost analysis gives FLOPs and bytes, and with them the
-roofline time at the card's nominal peaks (the profile of where time goes). Prints a table and,
-with --results, appends it with card, date and commit to a Markdown file.
+roofline time at the card's nominal peaks (the profile of where time goes). Each row's median
+and P95 go to stderr as soon as it is measured, so a run stopped at its time limit still says
+what it had; the table is printed at the end and, with --results, appended with card, date and
+commit to a Markdown file.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import time
 
 import jax
@@ -237,7 +240,16 @@ def main(argv=None) -> None:
         raise SystemExit(f"--rows: unknown {sorted(unknown)}; known: {sorted(measurements)}")
     if "first_action_full" in wanted and "sync_full_10" not in wanted:
         wanted.append("sync_full_10")
-    rows = {name: measurements[name]() for name in wanted if name in measurements}
+    rows = {}
+    for name in (n for n in wanted if n in measurements):
+        start = time.perf_counter()
+        rows[name] = measurements[name]()
+        ms = rows[name][0]
+        print(
+            f"{name}: median {statistics.median(ms):.3f} ms, P95 {np.percentile(ms, 95):.3f} ms "
+            f"({time.perf_counter() - start:.0f} s with compiles)",
+            file=sys.stderr, flush=True,
+        )
     if "first_action_full" in wanted:
         rows["first_action_full"] = rows["sync_full_10"]
 

@@ -1,16 +1,16 @@
 #!/usr/bin/env bash
 # The GPU benchmarks of the open issues, in priority order, for one device lease of at most
-# 600 s per command: part A is issue 3 (the only open issue): its latency table, the step's
-# profiles with xla and cuDNN attention and the variants (attention, GEMM backend); part B issue
-# 7's runtime table (interleaved first) and the prefill's profile; part C issue 7's runtime with
-# table modulation.
+# 600 s per command: part A is issue 3 (the only open issue): its latency table and the variants
+# (GEMM backend for the prefill's memcpys, the Pallas decode attention; the step's xla and cuDNN
+# profiles were taken on the H100 at 6b33c29); part B issue 7's runtime table (interleaved first)
+# and the prefill's profile; part C issue 7's runtime with table modulation.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
 #
 #   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|L|S
 #
-# L is part A cut to fit a lease of about 420 s (what is left after refused starts), S issue 3's
-# goal rows and the cuDNN step for about 250 s.
+# L is part A cut to fit a lease of about 420 s (what is left after refused starts), S the
+# prefill's GEMM-backend question alone for about 250 s.
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
@@ -38,21 +38,19 @@ rows=$rows,first_action_rolling,first_action_full,siglip_x3,llm_prefill
 case $part in
     A)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step rolling 165 bench_rolling.py --layout serving --rows "$rows" --repeats 200 \
-            --prefill-repeats 30 --results "$out/rolling.md"
-        step profile_step 50 profile_rolling.py --layout serving --steps 10 --top 45 \
-            --hlo "$out/step_hlo.txt" --results "$out/profile_step.md"
-        # cuDNN attention launches 229 kernels per step against 319 (count_kernels.py): where does
-        # its time go?
-        step profile_step_cudnn 40 profile_rolling.py --layout serving --attention cudnn --steps 10 \
-            --top 30 --results "$out/profile_step_cudnn.md"
-        # The weight GEMMs at M = 10 tokens took about 0.5 of the step's 0.9 ms on the H200
-        # (d356380), near 1.2 TB/s: does cuBLAS (no Triton GEMMs) read the weights faster?
-        step variants 310 rolling_variants.py --rows rolling_step,rolling_step_table,encode_context,siglip_x3 \
-            --repeats 200 --prefill-repeats 20 --timeout 75 --variant base=serving \
-            --variant cudnn=serving/cudnn --variant cublas=serving:--xla_gpu_enable_triton_gemm=false \
-            --variant cudnn_cublas=serving/cudnn:--xla_gpu_enable_triton_gemm=false \
-            --results "$out/variants.md"
+        # Cold, this step outran 150 s on the H100 (6b33c29); its rows now print as they finish.
+        step rolling 240 bench_rolling.py --layout serving --rows "$rows" --repeats 200 \
+            --prefill-repeats 20 --results "$out/rolling.md"
+        # encode_context on the H100 (6b33c29): 61 memcpy kernels, 2.35 of its 12.1 ms of GPU time.
+        # The GEMMs that autotuning hands from Triton to cuBLAS have their layer's slice of the
+        # stacked weights copied out first (dynamic-slice fusion only catches GEMMs that are cuBLAS
+        # before autotuning). no_fallback keeps every GEMM in Triton; cublas makes every GEMM
+        # cuBLAS from the start. pallas: the decode-attention kernel in the step, never timed.
+        step variants 330 rolling_variants.py --rows rolling_step,rolling_step_table,encode_context \
+            --repeats 200 --prefill-repeats 20 --timeout 80 --variant base=serving \
+            --variant no_fallback=serving:--xla_gpu_cublas_fallback=false \
+            --variant cublas=serving:--xla_gpu_enable_triton_gemm=false \
+            --variant pallas=serving/pallas --results "$out/variants.md"
         ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
@@ -66,25 +64,21 @@ case $part in
         step runtime_table 250 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
-    L)  # part A cut to fit a lease of about 420 s: fewer rows, no xla profile, two variants
+    L)  # part A cut to fit a lease of about 420 s: the goal rows, three variants
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step rolling 150 bench_rolling.py --layout serving \
-            --rows rolling_step,rolling_step_table,encode_context,sync_full_10,sync_rolling_10,first_action_rolling,siglip_x3,llm_prefill \
+        step rolling 200 bench_rolling.py --layout serving \
+            --rows rolling_step,encode_context,sync_full_10,first_action_rolling,siglip_x3,llm_prefill \
             --repeats 200 --prefill-repeats 20 --results "$out/rolling.md"
-        step profile_step_cudnn 40 profile_rolling.py --layout serving --attention cudnn --steps 10 \
-            --top 30 --results "$out/profile_step_cudnn.md"
-        step variants 220 rolling_variants.py --rows rolling_step,rolling_step_table,encode_context \
-            --repeats 200 --prefill-repeats 20 --timeout 70 --variant base=serving \
-            --variant cudnn=serving/cudnn --variant cudnn_cublas=serving/cudnn:--xla_gpu_enable_triton_gemm=false \
-            --results "$out/variants.md"
+        step variants 200 rolling_variants.py --rows rolling_step,encode_context \
+            --repeats 200 --prefill-repeats 20 --timeout 65 --variant base=serving \
+            --variant no_fallback=serving:--xla_gpu_cublas_fallback=false \
+            --variant cublas=serving:--xla_gpu_enable_triton_gemm=false --results "$out/variants.md"
         ;;
-    S)  # issue 3's goal rows and the cuDNN step, for a lease of about 250 s
+    S)  # the encode_context memcpy question alone, for a lease of about 250 s
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step rolling 170 bench_rolling.py --layout serving \
-            --rows rolling_step,encode_context,sync_full_10,siglip_x3,llm_prefill \
-            --repeats 200 --prefill-repeats 20 --results "$out/rolling.md"
-        step rolling_cudnn 60 bench_rolling.py --layout serving --attention cudnn \
-            --rows rolling_step,rolling_step_table --repeats 200 --results "$out/rolling_cudnn.md"
+        step variants 230 rolling_variants.py --rows rolling_step,encode_context \
+            --repeats 200 --prefill-repeats 20 --timeout 110 --variant base=serving \
+            --variant no_fallback=serving:--xla_gpu_cublas_fallback=false --results "$out/variants.md"
         ;;
     *)
         echo "part must be A, B, C, L or S, got $part" >&2

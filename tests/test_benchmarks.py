@@ -18,7 +18,7 @@ sys.path.insert(0, str(BENCHMARKS))
 from rolling_variants import parse_variant  # noqa: E402
 
 
-def run_script(script: str, *args: str, timeout: int = 600) -> str:
+def run_script(script: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
     env = dict(
         os.environ, JAX_PLATFORMS="cpu", RAVEL_COMMIT="test", PYTHONPATH=f"{REPO}{os.pathsep}{BENCHMARKS}"
     )
@@ -27,7 +27,7 @@ def run_script(script: str, *args: str, timeout: int = 600) -> str:
         capture_output=True, text=True, env=env, cwd=BENCHMARKS, timeout=timeout,
     )
     assert proc.returncode == 0, f"{script} {' '.join(args)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-    return proc.stdout
+    return proc
 
 
 def plan_rows() -> str:
@@ -69,7 +69,7 @@ def test_plan_passes_only_flags_its_scripts_take():
     steps = plan_steps()
     scripts = {script for script, _ in steps}
     assert scripts == {"bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py"}
-    helps = {script: run_script(script, "--help") for script in scripts}
+    helps = {script: run_script(script, "--help").stdout for script in scripts}
     # rolling_variants hands the flags it does not take to bench_rolling.
     helps["rolling_variants.py"] += helps["bench_rolling.py"]
     measured = set(plan_rows().split(","))  # what the next test runs
@@ -98,17 +98,22 @@ def test_bench_rolling_measures_every_row_the_plan_asks_for(tmp_path):
     rows = plan_rows()
     assert len(rows.split(",")) == 9
     results = tmp_path / "RESULTS.md"
-    run_script(
+    proc = run_script(
         "bench_rolling.py", "--small", "--layout", "serving", "--rows", rows, "--repeats", "2",
         "--prefill-repeats", "1", "--results", str(results),
     )
     text = results.read_text()
+    # Each measured row is reported as it finishes, in the order asked for (a run killed at its
+    # time limit keeps the rows before).
+    progress = re.findall(r"^(\w+): median ([\d.]+) ms, P95 [\d.]+ ms \(\d+ s with compiles\)$", proc.stderr, re.M)
+    assert [name for name, _ in progress] == [r for r in rows.split(",") if r != "first_action_full"]
     assert "commit test" in text
     (table,) = tables(text)
     by_name = {row["what"]: row for row in table}
     assert set(by_name) == set(rows.split(","))
     assert by_name["sync_full_10"]["ratio"] == "1.000"
     assert by_name["first_action_full"]["median ms"] == by_name["sync_full_10"]["median ms"]
+    assert all(by_name[name]["median ms"] == median for name, median in progress)
     assert all(float(row["median ms"]) > 0 for row in table)
 
 
