@@ -240,24 +240,22 @@ def main(argv=None) -> None:
         raise SystemExit(f"--rows: unknown {sorted(unknown)}; known: {sorted(measurements)}")
     if "first_action_full" in wanted and "sync_full_10" not in wanted:
         wanted.append("sync_full_10")
-    rows = {}
+    rows, summary = {}, {}
     for name in (n for n in wanted if n in measurements):
         start = time.perf_counter()
         rows[name] = measurements[name]()
         ms = rows[name][0]
+        summary[name] = {"median": statistics.median(ms), "p95": float(np.percentile(ms, 95)), "max": max(ms)}
         print(
-            f"{name}: median {statistics.median(ms):.3f} ms, P95 {np.percentile(ms, 95):.3f} ms "
+            f"{name}: median {summary[name]['median']:.3f} ms, P95 {summary[name]['p95']:.3f} ms "
             f"({time.perf_counter() - start:.0f} s with compiles)",
             file=sys.stderr, flush=True,
         )
     if "first_action_full" in wanted:
         rows["first_action_full"] = rows["sync_full_10"]
+        summary["first_action_full"] = summary["sync_full_10"]
 
-    base = statistics.median(rows["sync_full_10"][0]) if "sync_full_10" in rows else None
-    summary = {
-        name: {"median": statistics.median(ms), "p95": float(np.percentile(ms, 95)), "max": max(ms)}
-        for name, (ms, _) in rows.items()
-    }
+    base = summary["sync_full_10"]["median"] if "sync_full_10" in summary else None
     table_rows = []
     for name, (_, flops_bytes) in rows.items():
         median, p95, worst = (summary[name][k] for k in ("median", "p95", "max"))
