@@ -42,9 +42,9 @@ case $part in
         step rolling 240 bench_rolling.py --layout serving --rows "$rows" --repeats 200 \
             --prefill-repeats 20 --results "$out/rolling.md"
         # encode_context on the H100 (6b33c29): 61 memcpy kernels, 2.35 of its 12.1 ms of GPU time.
-        # The GEMMs that autotuning hands from Triton to cuBLAS have their layer's slice of the
-        # stacked weights copied out first (dynamic-slice fusion only catches GEMMs that are cuBLAS
-        # before autotuning). no_fallback keeps every GEMM in Triton; cublas makes every GEMM
+        # Most likely the GEMMs that autotuning hands from Triton to cuBLAS have their layer's slice
+        # of the stacked weights copied out first (on a CPU compile for the H100, dynamic-slice
+        # fusion only catches GEMMs that are cuBLAS before autotuning). no_fallback keeps every GEMM in Triton; cublas makes every GEMM
         # cuBLAS from the start. pallas: the decode-attention kernel in the step, never timed.
         step variants 330 rolling_variants.py --rows rolling_step,rolling_step_table,encode_context \
             --repeats 200 --prefill-repeats 20 --timeout 80 --variant base=serving \
