@@ -34,7 +34,7 @@ from flax import nnx
 from report import markdown_table, provenance, publish
 
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS, set_attention, to_serving_layout
-from ravel_jax.rolling import RollingConfig, RollingPolicy
+from ravel_jax.rolling import RollingConfig, RollingPolicy, default_prefill_gemms
 
 HERE = Path(__file__).resolve().parent
 FUNCTIONS = (
@@ -83,7 +83,8 @@ def abstract_on(device, tree, dtype=None):
 
 
 def calls_of(device, layout: str, attention: str) -> dict:
-    """{function: (jitted, abstract args)} for the functions in FUNCTIONS."""
+    """{function: [(jitted, abstract args), ...]} for the functions in FUNCTIONS: the
+    executables one call runs, in order (the chunks run the prefill's, then their steps')."""
     config = benchmark_model_config(horizon=10, text_tokens=200, small=False)
 
     def build():
@@ -91,7 +92,9 @@ def calls_of(device, layout: str, attention: str) -> dict:
         return to_serving_layout(model) if layout == "serving" else model
 
     # The model in its final layout, abstractly; "stacked" then leaves it as it is.
-    policy = RollingPolicy(nnx.eval_shape(build), RollingConfig(10, 1), "stacked")
+    policy = RollingPolicy(
+        nnx.eval_shape(build), RollingConfig(10, 1), "stacked", prefill_gemms=default_prefill_gemms(layout)
+    )
     on = lambda tree, dtype=None: abstract_on(device, tree, dtype)  # noqa: E731
     params = on(policy.params, jnp.bfloat16)  # bench_rolling's random_params are bf16 throughout
     obs = on(jax.eval_shape(lambda: random_observation(config, 1)))
@@ -101,14 +104,17 @@ def calls_of(device, layout: str, attention: str) -> dict:
     array = lambda dtype, shape=(): on(jax.ShapeDtypeStruct(shape, dtype))  # noqa: E731
     noise = array(jnp.float32, (1, config.action_horizon, config.action_dim))
     robot_state = obs.state
+    encode = (policy.encode_context, (params, obs))
     return {
-        "rolling_step": (policy.rolling_step, (params, state, context, array(jnp.float32, (1,)), robot_state)),
-        "rolling_step_table": (
-            policy.rolling_step_table, (params, table, state, context, array(jnp.int32, (1,)), robot_state)
-        ),
-        "encode_context": (policy.encode_context, (params, obs)),
-        "synchronous_chunk": (policy.synchronous_chunk, (params, state, obs, array(jnp.float32))),
-        "full_denoise_chunk": (policy.full_denoise_chunk, (params, obs, noise)),
+        "rolling_step": [(policy.rolling_step, (params, state, context, array(jnp.float32, (1,)), robot_state))],
+        "rolling_step_table": [
+            (policy.rolling_step_table, (params, table, state, context, array(jnp.int32, (1,)), robot_state))
+        ],
+        "encode_context": [encode],
+        "synchronous_chunk": [
+            encode, (policy.synchronous_updates, (params, state, context, robot_state, array(jnp.float32)))
+        ],
+        "full_denoise_chunk": [encode, (policy.denoise_chunk, (params, context, robot_state, noise))],
     }
 
 
@@ -209,16 +215,17 @@ def main(argv=None) -> None:
     calls = calls_of(device, args.layout, args.attention)
     rows = {}
     for name in wanted:
-        jitted, fn_args = calls[name]
-        start = time.perf_counter()
-        with jax.default_device(device):  # Pallas's Triton lowering asks the default device's kind
-            hlo = jitted.lower(*fn_args).compile().as_text()
+        counts, start = collections.Counter(), time.perf_counter()
+        for part, (jitted, fn_args) in enumerate(calls[name]):
+            with jax.default_device(device):  # Pallas's Triton lowering asks the default device's kind
+                hlo = jitted.lower(*fn_args).compile().as_text()
+            if args.hlo:
+                args.hlo.mkdir(parents=True, exist_ok=True)
+                (args.hlo / f"{name}{f'.{part}' if part else ''}.hlo.txt").write_text(hlo)
+            computations, entry = parse_computations(hlo)
+            counts += count_launches(computations, entry)
         seconds = time.perf_counter() - start
-        if args.hlo:
-            args.hlo.mkdir(parents=True, exist_ok=True)
-            (args.hlo / f"{name}.hlo.txt").write_text(hlo)
-        computations, entry = parse_computations(hlo)
-        rows[name] = (count_launches(computations, entry), seconds)
+        rows[name] = (counts, seconds)
         print(f"{name}: {sum(rows[name][0].values())} kernels (compiled in {seconds:.0f} s)", file=sys.stderr)
 
     kinds = ["gemm", "fusion", "attention", "triton", "copy"]

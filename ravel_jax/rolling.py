@@ -289,6 +289,46 @@ def to_absolute(relative_dims: tuple[bool, ...] | None, actions: Array, state: A
     return actions + shift
 
 
+PREFILL_GEMMS = ("cublas", "autotuned")
+# The XLA options `RollingPolicy.encode_context` is compiled with, per PREFILL_GEMMS entry.
+# "cublas" turns XLA's Triton GEMMs off for the prefill alone. In the serving layout, GEMMs that
+# autotuning moves from Triton to cuBLAS had their layer's slice of the stacked weights copied
+# out first (61 memcpys, 2.35 of 12.1 ms of GPU time on an H100), while GEMMs that are cuBLAS from
+# the start read the slices in place. On an H200 at 31e6ced: encode_context 10.19 ms against
+# 11.90 autotuned, while the same option made the rolling step 1.19x slower, so the step keeps
+# Triton (benchmarks/RESULTS.md). The options mean nothing to other backends.
+PREFILL_COMPILER_OPTIONS = {"cublas": {"xla_gpu_enable_triton_gemm": False}, "autotuned": None}
+
+
+class JitWithOptions:
+    """`fn` jitted twice: with XLA `compiler_options` for calls from Python, and plain for calls
+    traced inside another transformation (jax refuses compiler options on a nested jit; there
+    the enclosing program's compilation applies). Both give the same function; only the GEMM
+    backends, and with them the rounding, may differ. `lower` and `_cache_size` are the
+    Python-call executable's."""
+
+    def __init__(self, fn, compiler_options: dict | None):
+        self.traced = jax.jit(fn)
+        self.called = jax.jit(fn, compiler_options=compiler_options) if compiler_options else self.traced
+
+    def __call__(self, *args):
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(args)):
+            return self.traced(*args)
+        return self.called(*args)
+
+    def lower(self, *args):
+        return self.called.lower(*args)
+
+    def _cache_size(self) -> int:
+        return self.called._cache_size()
+
+
+def default_prefill_gemms(layout: str) -> str:
+    """The serving layout's prefill takes "cublas", measured faster; the stacked layout keeps
+    XLA's own choice ("autotuned"), openpi's compilation."""
+    return "cublas" if layout == "serving" else "autotuned"
+
+
 class RollingPolicy:
     """The jitted entry points of rolling inference for one model and one RollingConfig.
 
@@ -301,7 +341,9 @@ class RollingPolicy:
       rolling_step(params, state, context, delta, robot_state, fop_obs=None)
           -> (actions [B, h, A], new_state)
       synchronous_chunk(params, state, obs, delta0=0.0) -> (actions [B, K, h, A], new_state)
+          = synchronous_updates(params, state, encode_context(params, obs), obs.state, delta0)
       full_denoise_chunk(params, obs, noise) -> actions [B, H, A]
+          = denoise_chunk(params, encode_context(params, obs), obs.state, noise)
       modulation_table(params, delta0, max_offset) -> ModulationTable          (pi0.5)
       rolling_step_table(params, table, state, context, p, robot_state, fop_obs=None)
           -> (actions [B, h, A], new_state)
@@ -310,11 +352,17 @@ class RollingPolicy:
     None for one without. `rolling_step_table` is `rolling_step` reading the adaRMS modulations
     from a `ModulationTable` (built once per delta0; max_offset is static) instead of their
     weights, with the offset as whole control steps p [B] int32 (delta = p / K + delta0), or
-    None for a model without offset conditioning.
+    None for a model without offset conditioning. The two chunks are plain methods over two
+    jitted functions each, so the prefill is compiled once, with its own options.
     """
 
     def __init__(
-        self, model: Pi0, config: RollingConfig, layout: str = "stacked", attention: str = "xla"
+        self,
+        model: Pi0,
+        config: RollingConfig,
+        layout: str = "stacked",
+        attention: str = "xla",
+        prefill_gemms: str | None = None,
     ):
         """`layout`: "stacked" runs the model's own arrays as a layer scan (openpi's numerics,
         bit for bit); "serving" fuses the projection weights and unrolls the layers
@@ -322,9 +370,14 @@ class RollingPolicy:
         2.09 ms, encode_context 16.8 against 18.2 ms, benchmarks/RESULTS.md); it holds a second
         copy of the attention and MLP weights while the caller keeps `model`.
         `attention`: "xla" (openpi's numerics) or "cudnn" (fused kernels, NVIDIA GPUs only;
-        `ravel_jax.models.serving.set_attention`). The caller's `model` is left as it is."""
+        `ravel_jax.models.serving.set_attention`). The caller's `model` is left as it is.
+        `prefill_gemms`: how the prefill executable's matrix products are compiled on a GPU,
+        one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout)`."""
         if layout not in ("serving", "stacked"):
             raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
+        prefill_gemms = default_prefill_gemms(layout) if prefill_gemms is None else prefill_gemms
+        if prefill_gemms not in PREFILL_GEMMS:
+            raise ValueError(f"prefill_gemms must be one of {PREFILL_GEMMS}, got {prefill_gemms!r}")
         if layout == "serving" or attention != "xla":
             model = set_attention(nnx.merge(*nnx.split(model)), attention)
         if layout == "serving":
@@ -353,8 +406,8 @@ class RollingPolicy:
         def rolling_step(params, state, context, delta, robot_state, fop_obs=None):
             return rolling_update(merge(params), config, state, context, robot_state, delta, fop_obs)
 
-        def synchronous_chunk(params, state, obs, delta0=0.0):
-            """The paper's synchronous protocol: one prefill, then K updates with p = 0..K-1.
+        def synchronous_updates(params, state, context, robot_state, delta0):
+            """The K updates of the synchronous protocol, p = 0..K-1, against one context.
 
             pi0.5 reads the K updates' adaRMS modulations from a ModulationTable of offsets
             0..K-1 built in the same call: the modulation weights are read once, not K times
@@ -362,8 +415,7 @@ class RollingPolicy:
             no rolling update makes, gives NaN actions).
             """
             model = merge(params)
-            context = model.prefill(obs)
-            batch = obs.state.shape[0]
+            batch = robot_state.shape[0]
             table = None
             if model_config.pi05:
                 max_offset = config.num_slots - 1 if uses_offset else None
@@ -377,7 +429,7 @@ class RollingPolicy:
                 else:
                     offset = jnp.broadcast_to(temporal_offset(p, config.num_slots, delta0), (batch,))
                 actions, state = rolling_update(
-                    model, config, state, context, obs.state, offset, table=table
+                    model, config, state, context, robot_state, offset, table=table
                 )
                 return state, actions
 
@@ -388,11 +440,10 @@ class RollingPolicy:
             )
             return jnp.moveaxis(actions, 0, 1), state
 
-        def full_denoise_chunk(params, obs, noise):
-            """The baseline with the same budget: one prefill, K full-chunk Euler steps."""
-            actions = merge(params).sample_actions(None, obs, num_steps=config.num_slots, noise=noise)
-            state = jax.lax.convert_element_type(obs.state, jnp.float32)
-            return to_absolute(config.relative_dims, actions, state)
+        def denoise_chunk(params, context, robot_state, noise):
+            """The baseline's K full-chunk Euler steps against one context, absolute actions."""
+            actions = merge(params).denoise(context, robot_state, noise, num_steps=config.num_slots)
+            return to_absolute(config.relative_dims, actions, robot_state.astype(jnp.float32))
 
         def modulation_table(params, delta0, max_offset):
             return build_modulation_table(
@@ -403,12 +454,27 @@ class RollingPolicy:
             model = merge(params)
             return rolling_update(model, config, state, context, robot_state, p, fop_obs, table)
 
-        self.encode_context = jax.jit(encode_context)
+        self.prefill_gemms = prefill_gemms
+        self.encode_context = JitWithOptions(encode_context, PREFILL_COMPILER_OPTIONS[prefill_gemms])
         self.rolling_step = jax.jit(rolling_step, donate_argnums=1)
         self.modulation_table = jax.jit(modulation_table, static_argnums=2)
         self.rolling_step_table = jax.jit(rolling_step_table, donate_argnums=2)
-        self.synchronous_chunk = jax.jit(synchronous_chunk, donate_argnums=1)
-        self.full_denoise_chunk = jax.jit(full_denoise_chunk)
+        self.synchronous_updates = jax.jit(synchronous_updates, donate_argnums=1)
+        self.denoise_chunk = jax.jit(denoise_chunk)
+
+    def synchronous_chunk(self, params, state: RollingState, obs, delta0=0.0):
+        """The paper's synchronous protocol: one prefill, then K updates with p = 0..K-1 ->
+        (actions [B, K, h, A], new state). Two executables, `encode_context` and
+        `synchronous_updates` (which donates `state`), so that each keeps its own GEMM
+        compilation (`prefill_gemms`); traced inside another transformation, one program."""
+        context = self.encode_context(params, obs)
+        return self.synchronous_updates(params, state, context, obs.state, delta0)
+
+    def full_denoise_chunk(self, params, obs, noise: Array) -> Array:
+        """The baseline with the same budget: one prefill, K full-chunk Euler steps from
+        `noise` [B, H, A] -> absolute actions [B, H, A]; `encode_context` then `denoise_chunk`,
+        as in `synchronous_chunk`."""
+        return self.denoise_chunk(params, self.encode_context(params, obs), obs.state, noise)
 
     def merge(self, params: dict) -> Pi0:
         """The model (in the policy's layout) over `params`, a tree like `policy.params`."""

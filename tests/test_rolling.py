@@ -16,6 +16,7 @@ from ravel_jax.observation import Observation
 from ravel_jax.rolling import (
     RollingConfig,
     RollingPolicy,
+    default_prefill_gemms,
     init_rolling_state,
     rebase,
     rolling_update,
@@ -252,6 +253,28 @@ def test_params_of_another_structure_are_refused(models):
     del params["action_out_proj"]
     with pytest.raises(ValueError, match=r"structure of this policy's params .* got \d+ arrays"):
         policy.full_denoise_chunk(params, random_observation(base.config, 0), None)
+
+
+def test_prefill_gemms_is_checked_and_defaults_by_layout(models):
+    base, _ = models
+    with pytest.raises(ValueError, match=r"prefill_gemms must be one of \('cublas', 'autotuned'\), got 'triton'"):
+        RollingPolicy(base, RollingConfig(num_slots=10), prefill_gemms="triton")
+    assert (default_prefill_gemms("serving"), default_prefill_gemms("stacked")) == ("cublas", "autotuned")
+    assert RollingPolicy(base, RollingConfig(num_slots=10)).prefill_gemms == "autotuned"
+
+
+def test_prefill_with_compiler_options_inlines_into_an_enclosing_jit(models):
+    """jax refuses compiler options on a nested jit; encode_context traced inside another jit
+    runs as plain code and gives what the Python call (its own executable, compiled with the
+    cuBLAS options, which change nothing on the CPU) gives."""
+    base, _ = models
+    policy = RollingPolicy(base, RollingConfig(num_slots=10), prefill_gemms="cublas")
+    obs = random_observation(base.config, 2)
+    direct = policy.encode_context(policy.params, obs)
+    inlined = jax.jit(policy.encode_context)(policy.params, obs)
+    assert jax.tree.structure(direct) == jax.tree.structure(inlined)
+    for a, b in zip(jax.tree.leaves(direct), jax.tree.leaves(inlined)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_horizon_mismatch_is_refused(models):
