@@ -6,17 +6,18 @@
 # both GEMM backends, and the step with 1,024 keys (the rolling step's key count, 978, makes XLA
 # pad the probabilities and v per layer on the compile-only H100; 1,024 does not). Part E, for
 # a warm machine after A: the step under exhaustive Triton tiling search, and the profile of the
-# cuBLAS prefill. Parts B and C are issue 7's runtime tables.
+# cuBLAS prefill. Part F: the prefill against a baseline tree in the same lease. Parts B and C
+# are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -60,6 +61,18 @@ case $part in
         step profile_encode 60 profile_rolling.py --layout serving --function encode_context \
             --steps 5 --top 30 --results "$out/profile_encode.md"
         ;;
+    F)  # the prefill against a baseline tree, .bench_src/base (carried; ignored by git):
+        #   git archive BASE ravel_jax benchmarks | tar -x -C .bench_src/base
+        # and RAVEL_BASE_COMMIT=BASE. At 4d78fa3 SigLIP's biases sat in cuBLASLt epilogues.
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step prefill 270 bench_rolling.py --layout serving --prefill-repeats 30 \
+            --rows encode_context,sync_full_10,first_action_rolling,siglip_x3,llm_prefill \
+            --results "$out/prefill.md"
+        (cd ../.bench_src/base/benchmarks && PYTHONPATH=$PWD/..:$PWD \
+            RAVEL_COMMIT=${RAVEL_BASE_COMMIT:?set it to the commit of the baseline tree} step prefill_base 200 \
+            bench_rolling.py --layout serving --prefill-repeats 30 \
+            --rows encode_context,sync_full_10 --label "baseline tree" --results "$out/prefill_base.md")
+        ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
@@ -70,7 +83,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C or E, got $part" >&2
+        echo "part must be A, B, C, E or F, got $part" >&2
         exit 2
         ;;
 esac

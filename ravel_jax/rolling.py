@@ -40,7 +40,7 @@ import numpy as np
 from flax import nnx
 
 from ravel_jax.models.gemma import Modulation
-from ravel_jax.models.serving import set_attention, to_serving_layout
+from ravel_jax.models.serving import set_attention, set_bias_apart, to_serving_layout
 from ravel_jax.models.pi0 import Pi0, PrefixContext
 
 Array = jax.Array
@@ -378,8 +378,9 @@ class RollingPolicy:
         prefill_gemms = default_prefill_gemms(layout) if prefill_gemms is None else prefill_gemms
         if prefill_gemms not in PREFILL_GEMMS:
             raise ValueError(f"prefill_gemms must be one of {PREFILL_GEMMS}, got {prefill_gemms!r}")
-        if layout == "serving" or attention != "xla":
+        if layout == "serving" or attention != "xla" or prefill_gemms == "cublas":
             model = set_attention(nnx.merge(*nnx.split(model)), attention)
+            set_bias_apart(model, prefill_gemms == "cublas")
         if layout == "serving":
             model = to_serving_layout(model)
         model_config = model.config

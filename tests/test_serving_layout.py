@@ -8,7 +8,8 @@ from flax import nnx
 
 from ravel_jax.config import fixture_config
 from ravel_jax.models import gemma
-from ravel_jax.models.serving import set_attention, to_serving_layout
+from ravel_jax.models.linear import dense
+from ravel_jax.models.serving import set_attention, set_bias_apart, to_serving_layout
 from ravel_jax.rolling import RollingConfig, RollingPolicy
 from ravel_jax.models.pi0 import model_params
 from ravel_jax.observation import Observation
@@ -84,6 +85,34 @@ def test_attention_choice_is_checked_and_leaves_the_callers_model(model):
     assert served.PaliGemma.llm.layers.attn.implementation == "cudnn"
     assert served.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0.implementation == "cudnn"
     assert model.PaliGemma.llm.layers.attn.implementation == "xla"
+
+
+def test_bias_apart_rounds_the_product_then_adds_the_bias_behind_a_barrier():
+    x, kernel, bias = (jax.random.normal(jax.random.key(i), shape) for i, shape in enumerate([(6, 16), (16, 24), (24,)]))
+    apart = lambda: dense(x, kernel, bias, jnp.bfloat16, bias_apart=True)  # noqa: E731
+    primitives = [eqn.primitive.name for eqn in jax.make_jaxpr(apart)().eqns]
+    assert primitives.index("dot_general") < primitives.index("optimization_barrier") < primitives.index("add")
+    product = jnp.dot(x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16))
+    np.testing.assert_array_equal(np.asarray(jax.jit(apart)()), np.asarray(product + bias.astype(jnp.bfloat16)))
+
+
+def test_policy_adds_siglip_biases_apart_for_the_cublas_prefill_only(model):
+    """SigLIP's dense layers add their biases apart exactly when the prefill compiles with cuBLAS
+    GEMMs; the caller's model is left as it is, and the outputs stay the stacked layout's."""
+    config = RollingConfig(model.config.action_horizon, 1)
+    flags = lambda m: [  # noqa: E731
+        m.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0.bias_apart,
+        m.PaliGemma.img.Transformer.encoderblock.MlpBlock_0.Dense_0.bias_apart,
+        m.PaliGemma.img.Transformer.encoderblock.MlpBlock_0.Dense_1.bias_apart,
+    ]
+    for layout, gemms, expected in [("serving", None, True), ("serving", "autotuned", False), ("stacked", None, False)]:
+        policy = RollingPolicy(model, config, layout, prefill_gemms=gemms)
+        assert flags(policy.merge(policy.params)) == [expected] * 3, (layout, gemms)
+    assert flags(model) == [False] * 3
+    obs = observation(model.config)
+    apart = set_bias_apart(to_serving_layout(nnx.merge(*nnx.split(model))), True)
+    for a, b in zip(outputs(model, obs), outputs(apart, obs)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-4)
 
 
 def test_cudnn_call_computes_openpis_attention(model, monkeypatch):

@@ -34,11 +34,21 @@ def compute_dtype(dtype, *arrays: Array):
     return jnp.dtype(dtype) if dtype is not None else jnp.result_type(*arrays)
 
 
-def dense(x: Array, kernel: Array, bias: Array, dtype=None) -> Array:
+def dense(x: Array, kernel: Array, bias: Array, dtype=None, *, bias_apart: bool = False) -> Array:
     """`x @ kernel + bias` under openpi's dtype rules (module docstring): x [..., in], kernel
-    [in, out], bias [out]; `dtype` the compute dtype, or None to promote."""
+    [in, out], bias [out]; `dtype` the compute dtype, or None to promote.
+
+    `bias_apart` puts an optimization barrier between the product and the bias, so that XLA's
+    GPU compiler cannot fold the bias (and a following GELU) into a cuBLASLt epilogue: a cuBLAS
+    GEMM with an epilogue has its slice of a stacked kernel copied out first, one without reads
+    the slice in place (dynamic-slice fusion), and the bias joins the next elementwise kernel.
+    The product is then rounded to `dtype` before the bias is added, as the expression says.
+    """
     dtype = compute_dtype(dtype, x, kernel, bias)
-    return jnp.dot(x.astype(dtype), kernel.astype(dtype)) + bias.astype(dtype)
+    y = jnp.dot(x.astype(dtype), kernel.astype(dtype))
+    if bias_apart:
+        y = jax.lax.optimization_barrier(y)
+    return y + bias.astype(dtype)
 
 
 class Dense(nnx.Module):
@@ -63,7 +73,8 @@ class Dense(nnx.Module):
         self.kernel = nnx.Param(zeros(shape) if zero_init else lecun_normal(rngs, shape, in_features))
         self.bias = nnx.Param(zeros((*stack, out_features)))
         self.dtype = dtype
+        self.bias_apart = False  # see `dense`; `ravel_jax.models.serving.set_bias_apart`
 
     def __call__(self, x: Array, dtype=None) -> Array:
         """x [..., in] -> [..., out]; `dtype` overrides the layer's compute dtype for this call."""
-        return dense(x, self.kernel[...], self.bias[...], dtype or self.dtype)
+        return dense(x, self.kernel[...], self.bias[...], dtype or self.dtype, bias_apart=self.bias_apart)

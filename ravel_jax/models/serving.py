@@ -116,6 +116,18 @@ def set_attention(model, implementation: str, *, interpret: bool = False) -> Any
     return model
 
 
+def set_bias_apart(model, apart: bool) -> Any:
+    """Sets whether SigLIP's dense layers add their biases apart from the GEMM
+    (`ravel_jax.models.linear.dense`), in place; returns the model. For a prefill compiled with
+    cuBLAS GEMMs: at pi0.5 size, folded into cuBLASLt epilogues, the biases cost 216 copies of
+    the layers' weight slices per encode (0.70 ms of an H100's 9.9, benchmarks/RESULTS.md)."""
+    block = model.PaliGemma.img.Transformer.encoderblock
+    block.MultiHeadDotProductAttention_0.bias_apart = apart
+    block.MlpBlock_0.Dense_0.bias_apart = apart
+    block.MlpBlock_0.Dense_1.bias_apart = apart
+    return model
+
+
 def to_serving_layout(model) -> Any:
     """Puts a Pi0's Gemma and SigLIP tower in the serving layout, in place; returns the model.
 

@@ -85,6 +85,8 @@ class MultiHeadDotProductAttention(nnx.Module):
         # (GPU only; `ravel_jax.models.serving.set_attention`); "pallas" computes as "xla" here
         # (its kernel is for Gemma's cached calls).
         self.implementation = "xla"
+        # The serving layout's fused projections add their biases apart (`linear.dense`).
+        self.bias_apart = False
 
     def _project(self, x: Array) -> tuple[Array, Array, Array]:
         """q, k, v [B, P, N, H] of x [B, P, W].
@@ -94,7 +96,8 @@ class MultiHeadDotProductAttention(nnx.Module):
         """
         if hasattr(self, "qkv"):
             b, p, _ = x.shape
-            y = dense(x, self.qkv.w[...], self.qkv.b[...], self.dtype).reshape(b, p, 3, -1, self.head_dim)
+            y = dense(x, self.qkv.w[...], self.qkv.b[...], self.dtype, bias_apart=self.bias_apart)
+            y = y.reshape(b, p, 3, -1, self.head_dim)
             return y[:, :, 0], y[:, :, 1], y[:, :, 2]
         return self.query(x), self.key(x), self.value(x)
 
@@ -113,7 +116,7 @@ class MultiHeadDotProductAttention(nnx.Module):
         # encoded: [B, P, N, H]; the serving layout's out_proj.w is the out kernel as [NH, W].
         if hasattr(self, "out_proj"):
             flat = encoded.reshape(*encoded.shape[:2], -1)
-            return dense(flat, self.out_proj.w[...], self.out_proj.b[...], self.dtype)
+            return dense(flat, self.out_proj.w[...], self.out_proj.b[...], self.dtype, bias_apart=self.bias_apart)
         return self.out(encoded)
 
 
