@@ -164,7 +164,9 @@ def kernel_kind(opcode: str, line: str) -> str:
             return "triton"
         return target
     if opcode == "fusion":
-        return "gemm" if re.match(r"\s+(ROOT )?%gemm_fusion", line) else "fusion"
+        # A Triton GEMM, or a cuBLAS call that reads its weight slice in place (dynamic-slice fusion).
+        gemm = re.match(r"\s+(ROOT )?%gemm_fusion", line) or "calls=%dynamic-slice-fusion" in line
+        return "gemm" if gemm else "fusion"
     return opcode
 
 

@@ -64,14 +64,15 @@ case $part in
     F)  # the prefill against a baseline tree, .bench_src/base (carried; ignored by git):
         #   git archive BASE ravel_jax benchmarks | tar -x -C .bench_src/base
         # and RAVEL_BASE_COMMIT=BASE. At 4d78fa3 SigLIP's biases sat in cuBLASLt epilogues.
+        : "${RAVEL_BASE_COMMIT:?set it to the commit of the baseline tree}"
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step prefill 270 bench_rolling.py --layout serving --prefill-repeats 30 \
             --rows encode_context,sync_full_10,first_action_rolling,siglip_x3,llm_prefill \
             --results "$out/prefill.md"
-        (cd ../.bench_src/base/benchmarks && PYTHONPATH=$PWD/..:$PWD \
-            RAVEL_COMMIT=${RAVEL_BASE_COMMIT:?set it to the commit of the baseline tree} step prefill_base 200 \
-            bench_rolling.py --layout serving --prefill-repeats 30 \
-            --rows encode_context,sync_full_10 --label "baseline tree" --results "$out/prefill_base.md")
+        (cd ../.bench_src/base/benchmarks && PYTHONPATH=$PWD/..:$PWD RAVEL_COMMIT=$RAVEL_BASE_COMMIT \
+            step prefill_base 200 bench_rolling.py --layout serving --prefill-repeats 30 \
+            --rows encode_context,sync_full_10 --label "baseline tree" --results "$out/prefill_base.md"
+        )
         ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"

@@ -38,14 +38,24 @@ def plan_rows() -> str:
     return rows
 
 
-def plan_steps() -> list[tuple[str, list[str]]]:
-    """(script, arguments) of every `step` in gpu_plan.sh, with $rows expanded."""
+def plan_steps() -> list[tuple[str, list[str], dict[str, str]]]:
+    """(script, arguments, environment assignments) of every `step` in gpu_plan.sh, with $rows
+    expanded; a step may follow `NAME=value` assignments and a subshell's `(cd DIR &&`."""
     text = (BENCHMARKS / "gpu_plan.sh").read_text().replace("\\\n", " ").replace("$rows", plan_rows())
     steps = []
     for line in text.splitlines():
         words = shlex.split(line, comments=True)
+        env = {}
+        while words and words[0] != "step":
+            if words[0] == "(cd" and len(words) > 2 and words[2] == "&&":
+                words = words[3:]
+            elif re.match(r"^[A-Z_][A-Z0-9_]*=", words[0]):
+                name, _, value = words.pop(0).partition("=")
+                env[name] = value
+            else:
+                break
         if words[:1] == ["step"]:
-            steps.append((words[3], words[4:]))
+            steps.append((words[3], words[4:], env))
     return steps
 
 
@@ -67,13 +77,13 @@ def tables(section_text: str) -> list[list[dict[str, str]]]:
 
 def test_plan_passes_only_flags_its_scripts_take():
     steps = plan_steps()
-    scripts = {script for script, _ in steps}
+    scripts = {script for script, _, _ in steps}
     assert scripts == {"bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py"}
     helps = {script: run_script(script, "--help").stdout for script in scripts}
     # rolling_variants hands the flags it does not take to bench_rolling.
     helps["rolling_variants.py"] += helps["bench_rolling.py"]
     measured = set(plan_rows().split(","))  # what the next test runs
-    for script, args in steps:
+    for script, args, _ in steps:
         for flag in (a.split("=")[0] for a in args if a.startswith("--")):
             assert re.search(rf"{re.escape(flag)}\b", helps[script]), f"gpu_plan.sh passes {flag} to {script}, which lacks it"
         if "--rows" in args:
@@ -82,9 +92,15 @@ def test_plan_passes_only_flags_its_scripts_take():
 
 
 def test_plan_variants_parse_and_their_xla_flags_exist():
-    variants = [args[i + 1] for script, args in plan_steps() for i, a in enumerate(args) if a == "--variant"]
-    assert len(variants) >= 4
+    steps = plan_steps()
+    variants = [args[i + 1] for _, args, _ in steps for i, a in enumerate(args) if a == "--variant"]
+    plan = (BENCHMARKS / "gpu_plan.sh").read_text()
+    assert len(variants) == plan.count("--variant ") > 0
     flag_sets = {parse_variant(text)[3]: text for text in variants}  # each distinct set checked once
+    for _, _, env in steps:  # a step's own XLA_FLAGS=... prefix
+        if "XLA_FLAGS" in env:
+            flag_sets.setdefault(env["XLA_FLAGS"], f"XLA_FLAGS={env['XLA_FLAGS']}")
+    assert sum("XLA_FLAGS=" in line for line in plan.splitlines()) == sum("XLA_FLAGS" in env for _, _, env in steps)
     for flags, text in flag_sets.items():
         if flags:  # XLA aborts on an unknown flag on any platform, so the CPU checks the spelling
             proc = subprocess.run(

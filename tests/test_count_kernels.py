@@ -57,6 +57,15 @@ def test_reads_the_opcode_after_a_tuple_shape():
     assert count_launches(computations, entry) == {"attention": 1}
 
 
+def test_a_cublas_call_in_a_dynamic_slice_fusion_is_a_gemm():
+    line = (
+        "  %dynamic_slice_fusion = (bf16[768,3456]{1,0}, s8[33554432]{0}) fusion(%w, %x), "
+        "kind=kCustom, calls=%dynamic-slice-fusion"
+    )
+    computations, entry = parse_computations(f"ENTRY %e (w: bf16[2]) -> bf16[2] {{\n{line}\n}}\n")
+    assert count_launches(computations, entry) == {"gemm": 1}
+
+
 def test_a_loop_of_unknown_length_is_an_error_not_a_guess():
     hlo = HLO.replace(',"known_trip_count":{"n":"3"}', "").replace('{"known_trip_count":{"n":"3"},', "{")
     with pytest.raises(ValueError, match="while loop without a known trip count"):
