@@ -33,7 +33,7 @@ from bench_rolling import benchmark_model_config, random_observation
 from flax import nnx
 from report import markdown_table, provenance, publish
 
-from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS, set_attention, to_serving_layout
+from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS, to_serving_layout
 from ravel_jax.rolling import RollingConfig, RollingPolicy, default_prefill_gemms
 
 HERE = Path(__file__).resolve().parent
@@ -88,12 +88,14 @@ def calls_of(device, layout: str, attention: str) -> dict:
     config = benchmark_model_config(horizon=10, text_tokens=200, small=False)
 
     def build():
-        model = set_attention(config.create(nnx.Rngs(0)), attention)
+        model = config.create(nnx.Rngs(0))
         return to_serving_layout(model) if layout == "serving" else model
 
-    # The model in its final layout, abstractly; "stacked" then leaves it as it is.
+    # The model in its final layout, abstractly; "stacked" then leaves it as it is, and the
+    # policy sets the attention (on its own copy, as it does for every layout).
     policy = RollingPolicy(
-        nnx.eval_shape(build), RollingConfig(10, 1), "stacked", prefill_gemms=default_prefill_gemms(layout)
+        nnx.eval_shape(build), RollingConfig(10, 1), "stacked", attention,
+        prefill_gemms=default_prefill_gemms(layout),
     )
     on = lambda tree, dtype=None: abstract_on(device, tree, dtype)  # noqa: E731
     params = on(policy.params, jnp.bfloat16)  # bench_rolling's random_params are bf16 throughout
