@@ -6,18 +6,19 @@
 # both GEMM backends, and the step with 1,024 keys (the rolling step's key count, 978, makes XLA
 # pad the probabilities and v per layer on the compile-only H100; 1,024 does not). Part E, for
 # a warm machine after A: the step under exhaustive Triton tiling search, and the profile of the
-# cuBLAS prefill. Part F: the prefill against a baseline tree in the same lease. Parts B and C
-# are issue 7's runtime tables.
+# cuBLAS prefill. Part F: the prefill against a baseline tree in the same lease. Part G: the
+# Pallas decode attention, alone and in the step, against xla attention (sized for a lease with
+# little device time left: the step rows only). Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -74,6 +75,15 @@ case $part in
             --rows encode_context,sync_full_10 --label "baseline tree" --results "$out/prefill_base.md"
         )
         ;;
+    G)  # the Pallas decode attention (split over keys, 229 launches a step against 319) alone,
+        # then in the step against xla attention, each variant in its own process
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step decode_attention 60 bench_decode_attention.py --repeats 500 --keys 64,128,256 \
+            --results "$out/decode_attention.md"
+        step variants 200 rolling_variants.py --rows rolling_step,rolling_step_table \
+            --repeats 300 --timeout 95 --variant xla=serving --variant pallas=serving/pallas \
+            --results "$out/variants.md"
+        ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
@@ -84,7 +94,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, E or F, got $part" >&2
+        echo "part must be A, B, C, E, F or G, got $part" >&2
         exit 2
         ;;
 esac

@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 BENCHMARKS = REPO / "benchmarks"
 sys.path.insert(0, str(BENCHMARKS))
@@ -78,7 +80,10 @@ def tables(section_text: str) -> list[list[dict[str, str]]]:
 def test_plan_passes_only_flags_its_scripts_take():
     steps = plan_steps()
     scripts = {script for script, _, _ in steps}
-    assert scripts == {"bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py"}
+    assert scripts == {
+        "bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py",
+        "bench_decode_attention.py",
+    }
     helps = {script: run_script(script, "--help").stdout for script in scripts}
     # rolling_variants hands the flags it does not take to bench_rolling.
     helps["rolling_variants.py"] += helps["bench_rolling.py"]
@@ -162,3 +167,17 @@ def test_rolling_variants_and_profile_report_their_tables(tmp_path):
     run_script("profile_rolling.py", "--small", "--layout", "serving", "--steps", "2", "--results", str(results))
     overview, _kernels = tables(results.read_text())[-2:]
     assert float(next(row["value"] for row in overview if row["per call"] == "wall ms (median)")) > 0
+
+
+def test_bench_decode_attention_checks_each_kernel_then_reports_ratios(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    run_script(
+        "bench_decode_attention.py", "--layers", "2", "--repeats", "2", "--keys", "64,256",
+        "--interpret", "--results", str(results),
+    )
+    (table,) = tables(results.read_text())
+    assert [row["variant"] for row in table] == ["xla", "pallas_64", "pallas_256"]
+    assert table[0]["ratio to xla"] == "1.000" and table[0]["max abs diff"] == "0.0e+00"
+    for row in table[1:]:
+        assert 0 < float(row["max abs diff"]) < 3e-2  # bf16 rounding, not a wrong block
+        assert float(row["per layer us"]) == pytest.approx(float(row["median us"]) / 2, abs=0.05)

@@ -65,6 +65,23 @@ class KVCache(NamedTuple):
         return self.kv[..., 1, :, :, :]
 
 
+class LayerCache(NamedTuple):
+    """One layer's view of a stacked cache: `stack` [L, B, 2, S, K, H] (a `KVCache`'s kv) and
+    `layer`, the index of the layer (an int32 scalar, traced inside a layer scan).
+
+    The layers get the whole stack and their index rather than their slice, so that a kernel
+    can read its layer in place: XLA copies a slice out for a custom call's operand (18 copies
+    of 1 MB per rolling step at pi0.5 size with the Pallas decode attention).
+    """
+
+    stack: Array
+    layer: Array
+
+    def at_layer(self) -> KVCache:
+        """The layer's KVCache, kv [B, 2, S, K, H] (a slice XLA reads in place for its own ops)."""
+        return KVCache(jax.lax.dynamic_index_in_dim(self.stack, self.layer, keepdims=False))
+
+
 class Modulation(NamedTuple):
     """One expert's adaRMS modulations (scale, shift, gate concatenated, 3D wide): its layers'
     pre_attention and pre_ffw [L, *lead, 3D] and its final norm's final [*lead, 3D], where lead
@@ -171,6 +188,18 @@ def apply_rope(x: Array, positions: Array) -> Array:
     return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)
 
 
+def einsum_attention(q: Array, k: Array, v: Array, mask: Array) -> Array:
+    """openpi's attention: q [B, T, N, H] (RoPE applied, scaled), k and v [B, S, K, H], mask
+    [B, T, S] -> [B, T, N, H]; logits and softmax in float32, probabilities cast to k's dtype."""
+    b, t, n, h = q.shape
+    q = q.reshape(b, t, k.shape[2], n // k.shape[2], h)
+    # logits, probs: [B, K, G, T, S]
+    logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
+    logits = jnp.where(mask[:, None, None, :, :], logits, MASK_VALUE)
+    probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype)
+    return jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, h)
+
+
 class Attention(nnx.Module):
     """The shared attention; `q_einsum`/`kv_einsum`/`attn_vec_einsum` per expert (`_1`: expert 1)."""
 
@@ -221,7 +250,7 @@ class Attention(nnx.Module):
         xs: Sequence[Array | None],
         positions: Array,
         mask: Array,
-        cache: KVCache | None,
+        cache: LayerCache | None,
     ) -> tuple[list[Array | None], KVCache]:
         """xs[i]: [B, T_i, D_i] or None; positions [B, T]; mask [B, T, S] with S = cache + T.
 
@@ -244,12 +273,13 @@ class Attention(nnx.Module):
         new_kv = KVCache.stack(k, v)
         b, t, n, h = q.shape
         if cache is not None and self.implementation == "pallas":
-            # One kernel reads the cache in place (the prefill keeps XLA's einsums).
+            # The kernels read the layer in the cache stack (the prefill keeps XLA's einsums).
             encoded = decode_attention(
-                q, cache.k.astype(k.dtype), cache.v.astype(v.dtype), k, v, mask,
-                interpret=self.interpret,
+                q, cache.stack, cache.layer, k, v, mask, interpret=self.interpret
             )
             return self._outputs(xs, encoded), new_kv
+        if cache is not None:
+            cache = cache.at_layer()
         if cache is not None and self.implementation == "cudnn":
             # One fusion joins both halves, and cuDNN reads them where it wrote them.
             joined = KVCache(jnp.concatenate([cache.kv.astype(k.dtype), new_kv.kv], axis=-3))
@@ -276,12 +306,7 @@ class Attention(nnx.Module):
                 attends = jnp.any(mask, axis=-1)[:, :, None, None]
                 encoded = jnp.where(attends, encoded, jnp.zeros((), encoded.dtype))
         else:
-            q = q.reshape(b, t, self.num_kv_heads, n // self.num_kv_heads, h)
-            # logits, probs: [B, K, G, T, S]
-            logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
-            logits = jnp.where(mask[:, None, None, :, :], logits, MASK_VALUE)
-            probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype)
-            encoded = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, h)
+            encoded = einsum_attention(q, k, v, mask)
         return self._outputs(xs, encoded), new_kv
 
     def _outputs(self, xs: Sequence[Array | None], encoded: Array) -> list[Array | None]:
@@ -342,7 +367,7 @@ class Layers(nnx.Module):
     def _part(self, name: str, i: int):
         return getattr(self, name if i == 0 else f"{name}_{i}")
 
-    def __call__(self, xs, positions, mask, modulations, cache: KVCache | None):
+    def __call__(self, xs, positions, mask, modulations, cache: LayerCache | None):
         """One layer (called on a slice by `scan_layers`). Returns (new xs, this layer's k, v).
 
         modulations: per expert, this layer's (pre-attention, pre-ffw) adaRMS modulation
@@ -442,6 +467,11 @@ class Gemma(nnx.Module):
           (outputs, kv): final-normed outputs per expert (None where absent) and the KVCache of
           this call's own tokens, [L, B, T, K, H].
         """
+        if cache is not None and cache.kv.shape[0] != self.depth:
+            raise ValueError(
+                f"KV cache: expected {self.depth} layers (kv [L, B, 2, S, K, H]), found kv "
+                f"{cache.kv.shape}"
+            )
         xs = [None if x is None else x.astype(self.dtype) for x in xs]
         modulations = list(modulations) if modulations is not None else [None] * len(xs)
         conds = list(conds) if conds is not None else [None] * len(xs)
@@ -458,10 +488,13 @@ class Gemma(nnx.Module):
         ]
 
         def body(layer, carry, per_layer):
-            layer_cache, layer_modulations = per_layer
+            index, layer_modulations = per_layer
+            layer_cache = None if cache is None else LayerCache(cache.kv, index)
             return layer(carry, positions, mask, layer_modulations, layer_cache)
 
-        per_layer = (cache, layer_modulations)
+        # A NumPy constant, not an iota: XLA folds a constant's slices, and each layer's index
+        # would otherwise be a kernel of its own in the unrolled layers.
+        per_layer = (np.arange(self.depth, dtype=np.int32), layer_modulations)
         if adapters:
             xs, kv = self._scan_with_adapters(body, xs, per_layer, adapters, remat)
         else:
