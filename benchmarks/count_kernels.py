@@ -155,13 +155,16 @@ def opcode_of(line: str) -> str:
 
 
 def kernel_kind(opcode: str, line: str) -> str:
-    """A launch's category: gemm, attention, fusion, copy or the opcode itself."""
+    """A launch's category: gemm, attention, conv, triton, fusion, copy, or the opcode or
+    custom-call target itself."""
     if opcode == "custom-call":
         target = re.search(r'custom_call_target="([^"]+)"', line).group(1)
         if "cublas" in target:
             return "gemm"
         if "fmha" in target:
             return "attention"
+        if "cudnn$conv" in target:  # SigLIP's patch embedding
+            return "conv"
         if "triton" in target:
             return "triton"
         return target

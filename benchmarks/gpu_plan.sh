@@ -7,8 +7,8 @@
 # pad the probabilities and v per layer on the compile-only H100; 1,024 does not). Part E, for
 # a warm machine after A: the step under exhaustive Triton tiling search, and the profile of the
 # cuBLAS prefill. Part F: the prefill against a baseline tree in the same lease. Part G: the
-# Pallas decode attention, alone and in the step, against xla attention (sized for a lease with
-# little device time left: the step rows only). Parts B and C are issue 7's runtime tables.
+# Pallas decode attention, alone and in the step against xla attention, and the pallas step's
+# profile (the step rows only: about 350 s). Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
 #
@@ -76,13 +76,16 @@ case $part in
         )
         ;;
     G)  # the Pallas decode attention (split over keys, 229 launches a step against 319) alone,
-        # then in the step against xla attention, each variant in its own process
+        # then in the step against xla attention, each variant in its own process, then the
+        # pallas step's profile
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step decode_attention 60 bench_decode_attention.py --repeats 500 --keys 64,128,256 \
             --results "$out/decode_attention.md"
         step variants 200 rolling_variants.py --rows rolling_step,rolling_step_table \
             --repeats 300 --timeout 95 --variant xla=serving --variant pallas=serving/pallas \
             --results "$out/variants.md"
+        step profile_pallas 90 profile_rolling.py --layout serving --attention pallas --steps 10 \
+            --top 20 --results "$out/profile_pallas.md"
         ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"

@@ -369,8 +369,9 @@ class RollingPolicy:
         (`ravel_jax.models.serving`), the faster form on a GPU (H200: rolling step 1.38 against
         2.09 ms, encode_context 16.8 against 18.2 ms, benchmarks/RESULTS.md); it holds a second
         copy of the attention and MLP weights while the caller keeps `model`.
-        `attention`: "xla" (openpi's numerics) or "cudnn" (fused kernels, NVIDIA GPUs only;
-        `ravel_jax.models.serving.set_attention`). The caller's `model` is left as it is.
+        `attention`: "xla" (openpi's numerics), "cudnn" or "pallas" (fused kernels, NVIDIA
+        GPUs only; `ravel_jax.models.serving.set_attention`). The caller's `model` is left as
+        it is.
         `prefill_gemms`: how the prefill executable's matrix products are compiled on a GPU,
         one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout)`."""
         if layout not in ("serving", "stacked"):

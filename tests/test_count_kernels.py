@@ -55,6 +55,9 @@ def test_reads_the_opcode_after_a_tuple_shape():
     assert opcode_of(line) == "custom-call"
     computations, entry = parse_computations(f"ENTRY %e (a: f32[2]) -> f32[2] {{\n{line}\n}}\n")
     assert count_launches(computations, entry) == {"attention": 1}
+    conv = line.replace("__cudnn$fmhaScaleBiasSoftmax", "__cudnn$convBiasActivationForward")
+    computations, entry = parse_computations(f"ENTRY %e (a: f32[2]) -> f32[2] {{\n{conv}\n}}\n")
+    assert count_launches(computations, entry) == {"conv": 1}
 
 
 def test_a_cublas_call_in_a_dynamic_slice_fusion_is_a_gemm():

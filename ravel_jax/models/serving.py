@@ -100,8 +100,8 @@ def set_attention(model, implementation: str, *, interpret: bool = False) -> Any
     attention (`jax.nn.dot_product_attention(implementation="cudnn")`, float32 softmax inside
     the kernel, masks as an additive bias), which needs an NVIDIA GPU and rounds differently;
     "pallas" runs Gemma's cached calls (the action expert's rolling and Euler steps) through
-    `ravel_jax.models.decode_attention`, one Triton kernel per layer that reads the prefix cache
-    in place, and everything else as "xla". Pallas's Triton backend needs an NVIDIA GPU unless
+    `ravel_jax.models.decode_attention`, two Triton kernels per layer (one split over the keys,
+    one joining the splits) that read the prefix cache in place, and everything else as "xla". Pallas's Triton backend needs an NVIDIA GPU unless
     `interpret` runs its interpreter (any backend, slow: for checking on the CPU); jax 0.11
     marks that backend deprecated.
     """
