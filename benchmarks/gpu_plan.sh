@@ -75,7 +75,7 @@ case $part in
             --rows encode_context,sync_full_10 --label "baseline tree" --results "$out/prefill_base.md"
         )
         ;;
-    G)  # the Pallas decode attention (split over keys, 229 launches a step against 319) alone,
+    G)  # the Pallas decode attention (split over keys, 228 launches a step against 318) alone,
         # then in the step against xla attention, each variant in its own process, then the
         # pallas step's profile
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"

@@ -167,6 +167,28 @@ def test_offset_encoder_at_init_changes_nothing_bitwise(models):
     np.testing.assert_array_equal(np.asarray(v_base), np.asarray(v_offset))
 
 
+def test_one_offset_per_sample_conditions_every_token_alike(random_model):
+    """An offset [B] with a time per token [B, H] adds the sample's offset embedding to every
+    token's conditioning, as the offset given per token does."""
+    config = dataclasses.replace(fixture_config(dtype="float32"), offset_conditioning=True)
+    model = random_model(config, scale=0.3)
+    x = jax.random.normal(jax.random.key(2), (2, config.action_horizon, config.action_dim))
+    t = jax.random.uniform(jax.random.key(3), (2, config.action_horizon))
+    offset = jnp.array([0.3, -0.7])
+
+    @nnx.jit
+    def conds(model):
+        per_sample = model.embed_suffix(None, x, t, offset)[3]
+        per_token = model.embed_suffix(None, x, t, jnp.broadcast_to(offset[:, None], t.shape))[3]
+        expected = model.time_conditioning(t) + model.offset_embedding(offset)[:, None, :]
+        return per_sample, per_token, expected, model.time_conditioning(t)
+
+    per_sample, per_token, expected, time_only = (np.asarray(a) for a in conds(model))
+    np.testing.assert_array_equal(per_sample, per_token)
+    np.testing.assert_allclose(per_sample, expected, rtol=0, atol=1e-5)
+    assert np.abs(per_sample - time_only).max() > 0.1  # the offset moves the conditioning
+
+
 def test_rolling_step_traces_once_over_100_steps(models):
     _, model = models
     config = model.config

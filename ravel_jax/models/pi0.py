@@ -173,6 +173,11 @@ class Pi0(nnx.Module):
         if config.pi05:
             cond = self.time_conditioning(time)
             if offset is not None:
+                if offset.ndim < time.ndim:
+                    # One offset per token: the MLP then runs as GEMMs of H rows, where XLA
+                    # computes a single row as a product written out in float32 and summed
+                    # (two launches and 8 MB per Dense at pi0.5 size).
+                    offset = jnp.broadcast_to(offset[:, None], time.shape)
                 offset_emb = self.offset_embedding(offset)
                 cond = cond + (offset_emb[:, None, :] if offset_emb.ndim < cond.ndim else offset_emb)
             tokens = action_tokens
