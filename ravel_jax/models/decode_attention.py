@@ -10,9 +10,10 @@ copied out for the kernel), and the softmax stays on chip.
 
 Grid: (batch, KV head, block of 16 query rows, block of keys). The rows of KV head k are its
 G = N / K query heads at each of the T tokens, row r = t * G + g, so the G heads that share k's
-keys read them together. Key block j < ceil(P / 64) is cached keys [64 j, 64 j + 64) (the last
-starts at P - 64 and masks the keys block j - 1 took, so no read leaves the array); the last
-block is the T new keys, padded to a multiple of 16 with masked keys. At pi0.5 size that is
+keys read them together. With `keys_per_block` 64 (the default), key block j < ceil(P / 64) is
+cached keys [64 j, 64 j + 64) (the last starts at P - 64 and masks the keys block j - 1 took, so
+no read leaves the array); the last block is the T new keys, padded to a multiple of 16 with
+masked keys. At pi0.5 size that is
 1 x 1 x 5 x 17 = 85 programs, each one [16, 64] tile of logits: an earlier form walked the keys
 in 5 programs and made the rolling step 1.27x slower (H200, 31e6ced). Each program writes its
 block's unnormalised output and its row maxima and sums; the join (one program per row block)
