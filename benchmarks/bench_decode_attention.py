@@ -31,7 +31,7 @@ import numpy as np
 from report import markdown_table, provenance, publish
 
 from ravel_jax.models.decode_attention import decode_attention
-from ravel_jax.models.gemma import KVCache, einsum_attention
+from ravel_jax.models.gemma import LayerCache, einsum_attention
 
 LAYERS, TOKENS, HEADS, HEAD_DIM, CACHED = 18, 10, 8, 256, 968
 TOLERANCE = 3e-2  # bf16 outputs of order 1; a wrong key block or mask moves them by ~0.3
@@ -51,7 +51,7 @@ def inputs(layers: int, seed: int = 0):
 
 
 def xla_layer(q, cache, layer, k_new, v_new, mask):
-    kv = KVCache(cache[layer])
+    kv = LayerCache(cache, layer).at_layer()  # the layer's slice, as the model takes it
     k = jnp.concatenate([kv.k, k_new], axis=1)
     v = jnp.concatenate([kv.v, v_new], axis=1)
     return einsum_attention(q, k, v, mask)

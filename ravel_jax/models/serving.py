@@ -101,9 +101,9 @@ def set_attention(model, implementation: str, *, interpret: bool = False) -> Any
     the kernel, masks as an additive bias), which needs an NVIDIA GPU and rounds differently;
     "pallas" runs Gemma's cached calls (the action expert's rolling and Euler steps) through
     `ravel_jax.models.decode_attention`, two Triton kernels per layer (one split over the keys,
-    one joining the splits) that read the prefix cache in place, and everything else as "xla". Pallas's Triton backend needs an NVIDIA GPU unless
-    `interpret` runs its interpreter (any backend, slow: for checking on the CPU); jax 0.11
-    marks that backend deprecated.
+    one joining the splits) that read the prefix cache in place, and everything else as "xla".
+    Pallas's Triton backend needs an NVIDIA GPU unless `interpret` runs its interpreter (any
+    backend, slow: for checking on the CPU); jax 0.11 marks that backend deprecated.
     """
     if implementation not in ATTENTION_IMPLEMENTATIONS:
         raise ValueError(
