@@ -8,17 +8,19 @@
 # a warm machine after A: the step under exhaustive Triton tiling search, and the profile of the
 # cuBLAS prefill. Part F: the prefill against a baseline tree in the same lease. Part G: the
 # Pallas decode attention, alone and in the step against xla attention, and the pallas step's
-# profile (the step rows only: about 350 s). Parts B and C are issue 7's runtime tables.
+# profile (the step rows only: about 350 s). Part H: the step with the Pallas layers against
+# xla and pallas attention, then the layers' products alone over block sizes (about 450 s).
+# Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -87,6 +89,16 @@ case $part in
         step profile_pallas 90 profile_rolling.py --layout serving --attention pallas --steps 10 \
             --top 20 --results "$out/profile_pallas.md"
         ;;
+    H)  # the Pallas layers (six kernels a layer; 157 launches a step against 228 and 318): the
+        # step under xla, pallas and pallas_layers, each in its own process, then the four
+        # products alone over block sizes
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step variants 300 rolling_variants.py --rows rolling_step,rolling_step_table \
+            --repeats 300 --timeout 95 --variant xla=serving --variant pallas=serving/pallas \
+            --variant pallas_layers=serving/pallas_layers --results "$out/variants.md"
+        step decode_gemms 150 bench_decode_gemms.py --repeats 200 \
+            --blocks 16x256,32x256,64x256,32x512 --results "$out/decode_gemms.md"
+        ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
@@ -97,7 +109,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, E, F or G, got $part" >&2
+        echo "part must be A, B, C, E, F, G or H, got $part" >&2
         exit 2
         ;;
 esac

@@ -82,7 +82,7 @@ def test_plan_passes_only_flags_its_scripts_take():
     scripts = {script for script, _, _ in steps}
     assert scripts == {
         "bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py",
-        "bench_decode_attention.py",
+        "bench_decode_attention.py", "bench_decode_gemms.py",
     }
     helps = {script: run_script(script, "--help").stdout for script in scripts}
     # rolling_variants hands the flags it does not take to bench_rolling.
@@ -180,4 +180,22 @@ def test_bench_decode_attention_checks_each_kernel_then_reports_ratios(tmp_path)
     assert table[0]["ratio to xla"] == "1.000" and table[0]["max abs diff"] == "0.0e+00"
     for row in table[1:]:
         assert 0 < float(row["max abs diff"]) < 3e-2  # bf16 rounding, not a wrong block
+        assert float(row["per layer us"]) == pytest.approx(float(row["median us"]) / 2, abs=0.05)
+
+
+def test_bench_decode_gemms_checks_each_kernel_then_reports_ratios(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    run_script(
+        "bench_decode_gemms.py", "--layers", "2", "--repeats", "1", "--products", "gate_up,down",
+        "--blocks", "32x256,16x512", "--interpret", "--results", str(results),
+    )
+    (table,) = tables(results.read_text())
+    assert [(row["product"], row["variant"]) for row in table] == [
+        (product, variant) for product in ("gate_up", "down") for variant in ("xla", "pallas_32x256", "pallas_16x512")
+    ]
+    for row in table:
+        if row["variant"] == "xla":
+            assert row["ratio to xla"] == "1.000" and row["max rel diff"] == "0.0e+00"
+        else:
+            assert 0 < float(row["max rel diff"]) < 5e-2  # bf16 rounding, not a wrong layer or block
         assert float(row["per layer us"]) == pytest.approx(float(row["median us"]) / 2, abs=0.05)

@@ -29,6 +29,7 @@ from flax import nnx
 
 from ravel_jax.config import GemmaConfig
 from ravel_jax.models.decode_attention import MASK_VALUE, decode_attention
+from ravel_jax.models.decode_gemms import matmul_residual, norm_matmul
 from ravel_jax.models.linear import Dense, lecun_normal, zeros
 from ravel_jax.models.scan import scan_layer_range, scan_layers
 
@@ -219,7 +220,8 @@ class Attention(nnx.Module):
         self.num_kv_heads = configs[0].num_kv_heads
         self.head_dim = configs[0].head_dim
         # "xla": openpi's einsum-and-softmax numerics; "cudnn": cuDNN's fused attention kernel;
-        # "pallas": cached calls through `decode_attention` (both GPU only;
+        # "pallas": cached calls through `decode_attention`; "pallas_layers": cached calls'
+        # whole layers as Pallas kernels (`Layers.cached_layer`) (all GPU only;
         # `ravel_jax.models.serving.set_attention`). `interpret` runs Pallas's interpreter.
         self.implementation = "xla"
         self.interpret = False
@@ -272,7 +274,7 @@ class Attention(nnx.Module):
         v = jnp.concatenate(vs, axis=1)
         new_kv = KVCache.stack(k, v)
         b, t, n, h = q.shape
-        if cache is not None and self.implementation == "pallas":
+        if cache is not None and self.implementation in ("pallas", "pallas_layers"):
             # The kernels read the layer in the cache stack (the prefill keeps XLA's einsums).
             encoded = decode_attention(
                 q, cache.stack, cache.layer, k, v, mask, interpret=self.interpret
@@ -396,6 +398,70 @@ class Layers(nnx.Module):
         return out, kv
 
 
+    def cached_layer(self, index, xs, positions, mask, modulation_rows, cache: LayerCache):
+        """Layer `index` of a cached call with one expert present, as six Pallas kernels: the
+        normed q/k/v projection, `decode_attention`'s two, the output projection with its gated
+        residual, the normed GeGLU product and the MLP's second product with its residual
+        (`ravel_jax.models.decode_gemms`). Called on the whole stack (not a slice), so that the
+        kernels read the layer's weights in place.
+
+        xs: per expert, [B, T, D] for the one present, None for the others; modulation_rows:
+        that expert's (pre-attention, pre-ffw) modulation stacks [L, B * T, 3D]
+        (`cached_modulation_rows`). Returns (new xs, this layer's k, v), as `__call__`.
+        """
+        (i,) = [i for i, x in enumerate(xs) if x is not None]
+        suffix = "" if i == 0 else f"_{i}"
+        attn, mlp = self.attn, self._part("mlp", i)
+        qkv_proj = getattr(attn, f"qkv_proj{suffix}", None)
+        if qkv_proj is None:
+            raise ValueError(
+                "attention 'pallas_layers' needs the serving layout's fused weights "
+                "(ravel_jax.models.serving.to_serving_layout)"
+            )
+        x = xs[i]
+        b, t, width = x.shape
+        rows = x.reshape(b * t, width)
+        interpret = attn.interpret
+        attention_rows, ffw_rows = modulation_rows
+        projected = norm_matmul(rows, attention_rows, qkv_proj.w[...], index, interpret=interpret)
+        projected = projected.reshape(b, t, -1, attn.head_dim)
+        heads = projected.shape[2] - 2 * attn.num_kv_heads
+        k, v = jnp.split(projected[:, :, heads:], 2, axis=2)
+        q = apply_rope(projected[:, :, :heads], positions)
+        q = q * jnp.asarray(attn.head_dim**-0.5, q.dtype)
+        k = apply_rope(k, positions)
+        encoded = decode_attention(q, cache.stack, cache.layer, k, v, mask, interpret=interpret)
+        out_w = attn._out(i).w[...]
+        out_w = out_w.reshape(out_w.shape[0], -1, out_w.shape[-1])  # [L, N H, D]
+        rows = matmul_residual(encoded.reshape(b * t, -1), out_w, rows, attention_rows, index, interpret=interpret)
+        hidden = norm_matmul(rows, ffw_rows, mlp.gate_up[...], index, geglu=True, interpret=interpret)
+        rows = matmul_residual(hidden, mlp.linear[...], rows, ffw_rows, index, interpret=interpret)
+        out = list(xs)
+        out[i] = rows.reshape(b, t, width)
+        return out, KVCache.stack(k, v)
+
+    def cached_modulation_rows(self, i: int, rows: int, modulation: Modulation | None):
+        """Expert i's (pre-attention, pre-ffw) norms as `decode_gemms` stacks [L, rows, 3D]:
+        adaRMS modulations with leading axes [B] (broadcast over the tokens) or [B, T]
+        flattened to rows; a plain RMSNorm as (scale, 0, 1)."""
+        def stack(m):
+            depth, width = m.shape[0], m.shape[-1]
+            per_row = m.reshape(depth, -1, width)
+            if per_row.shape[1] != rows:
+                per_row = jnp.repeat(per_row, rows // per_row.shape[1], axis=1)
+            return per_row
+
+        if modulation is not None:
+            return stack(modulation.pre_attention), stack(modulation.pre_ffw)
+
+        def plain(norm):
+            scale = norm.scale[...]
+            modulation = jnp.concatenate([scale, jnp.zeros_like(scale), jnp.ones_like(scale)], axis=-1)
+            return jnp.broadcast_to(modulation[:, None], (scale.shape[0], rows, modulation.shape[-1]))
+
+        return plain(self._part("pre_attention_norm", i)), plain(self._part("pre_ffw_norm", i))
+
+
 class Embedder(nnx.Module):
     """Token embedding of expert 0, `input_embedding` [V, D]; multiplied by sqrt(D)."""
 
@@ -487,9 +553,23 @@ class Gemma(nnx.Module):
             for x, m in zip(xs, modulations)
         ]
 
+        present = [i for i, x in enumerate(xs) if x is not None]
+        fused_rows = None
+        if cache is not None and self.layers.attn.implementation == "pallas_layers":
+            if len(present) != 1:
+                raise ValueError(
+                    f"attention 'pallas_layers': a cached call runs one expert, found {len(present)}"
+                )
+            (i,) = present
+            b, t = xs[i].shape[:2]
+            fused_rows = self.layers.cached_modulation_rows(i, b * t, modulations[i])
+
         def body(layer, carry, per_layer):
             index, layer_modulations = per_layer
             layer_cache = None if cache is None else LayerCache(cache.kv, index)
+            if fused_rows is not None:
+                # The whole stack, closed over: the kernels index it by layer.
+                return self.layers.cached_layer(index, carry, positions, mask, fused_rows, layer_cache)
             return layer(carry, positions, mask, layer_modulations, layer_cache)
 
         # A NumPy constant, not an iota: XLA folds a constant's slices, and each layer's index

@@ -88,7 +88,7 @@ def fuse_siglip_projections(block: nnx.Module) -> nnx.Module:
     return block
 
 
-ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn", "pallas")
+ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn", "pallas", "pallas_layers")
 
 
 def set_attention(model, implementation: str, *, interpret: bool = False) -> Any:
@@ -101,7 +101,10 @@ def set_attention(model, implementation: str, *, interpret: bool = False) -> Any
     the kernel, masks as an additive bias), which needs an NVIDIA GPU and rounds differently;
     "pallas" runs Gemma's cached calls (the action expert's rolling and Euler steps) through
     `ravel_jax.models.decode_attention`, two Triton kernels per layer (one split over the keys,
-    one joining the splits) that read the prefix cache in place, and everything else as "xla".
+    one joining the splits) that read the prefix cache in place, and everything else as "xla";
+    "pallas_layers" runs those cached calls' whole layers as six Pallas kernels each (the same
+    attention, and the matrix products with their norms and gated residuals fused in,
+    `ravel_jax.models.decode_gemms`; the serving layout only).
     Pallas's Triton backend needs an NVIDIA GPU unless `interpret` runs its interpreter (any
     backend, slow: for checking on the CPU); jax 0.11 marks that backend deprecated.
     """

@@ -1,0 +1,148 @@
+"""The action expert's matrix products in a cached call alone: XLA against the Pallas kernels of
+`ravel_jax.models.decode_gemms`, over their block sizes.
+
+At pi0.5 size (bf16, 10 rows: batch 1 x 10 tokens, 18 layers of width 1024), each product runs
+for all 18 layers in one jit, each layer reading its slice of one weight stack, as a rolling
+step does:
+
+  qkv       norm(x) @ W_qkv            [10, 1024] x [1024, 2560]
+  gate_up   GeGLU of norm(x) @ W_gu    [10, 1024] x [1024, 2 x 4096]
+  out       x + gate * (h @ W_out)     [10, 2048] x [2048, 1024]
+  down      x + gate * (h @ W_down)    [10, 4096] x [4096, 1024]
+
+`xla` is the model's einsum path (the adaRMS norm, the product and the gated residual as jnp
+ops, which XLA compiles to a GEMM and fusions); `pallas_NxK` the kernel with N output columns
+and K inner elements per program step. Checked first: each variant's last layer against xla's
+(bf16; the kernels round once, XLA after each op: the largest difference relative to
+max(|xla|, 1)). Timed: the host clock around each call with
+`block_until_ready`, after warm-up; the table gives the median over the 18 layers' call, the
+median per layer, the weights' bytes over that time and the ratio to xla, measured in the same
+run.
+
+  python benchmarks/bench_decode_gemms.py --repeats 300 --results benchmarks/RESULTS.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import statistics
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from bench_decode_attention import timed
+from report import markdown_table, provenance, publish
+
+from ravel_jax.models.decode_gemms import matmul_residual, norm_matmul
+from ravel_jax.models.gemma import rms_normalize
+
+LAYERS, ROWS, WIDTH, HEADS_WIDTH, MLP = 18, 10, 1024, 2560, 4096
+# Of |diff| / max(|xla|, 1). XLA's bf16 GeGLU (three roundings) is itself 2.8e-2 from the float32
+# one, the kernel's 3.9e-3; a wrong layer or column block moves it by ~1.
+TOLERANCE = 5e-2
+# product: (inner dimension, weight columns, GeGLU, normed input)
+PRODUCTS = {
+    "qkv": (WIDTH, HEADS_WIDTH, False, True),
+    "gate_up": (WIDTH, 2 * MLP, True, True),
+    "out": (2 * WIDTH, WIDTH, False, False),
+    "down": (MLP, WIDTH, False, False),
+}
+
+
+def inputs(product: str, layers: int, seed: int = 0):
+    """(x [10, 1024], modulation [L, 10, 3072], w [L, inner, columns], h [10, inner]) in bf16."""
+    inner, columns, _, _ = PRODUCTS[product]
+    keys = jax.random.split(jax.random.key(seed), 4)
+    x = jax.random.normal(keys[0], (ROWS, WIDTH), jnp.bfloat16)
+    modulation = (0.3 * jax.random.normal(keys[1], (layers, ROWS, 3 * WIDTH))).astype(jnp.bfloat16)
+    w = (jax.random.normal(keys[2], (layers, inner, columns)) / np.sqrt(inner)).astype(jnp.bfloat16)
+    h = jax.random.normal(keys[3], (ROWS, inner), jnp.bfloat16)
+    return x, modulation, w, h
+
+
+def xla_product(product: str, x, modulation, w, h, layer: int):
+    """The model's einsum-path ops for one layer (gemma.AdaRMSNorm, FeedForward, gated_residual)."""
+    _, _, geglu, normed = PRODUCTS[product]
+    scale, shift, gate = jnp.split(modulation[layer], 3, axis=-1)
+    if not normed:
+        return x + jnp.dot(h, w[layer]) * gate
+    y = (rms_normalize(x) * (1 + scale) + shift).astype(x.dtype)
+    out = jnp.dot(y, w[layer])
+    if not geglu:
+        return out
+    g, u = jnp.split(out, 2, axis=-1)
+    return jax.nn.gelu(g, approximate=True) * u
+
+
+def pallas_product(product: str, x, modulation, w, h, layer: int, *, block_n, block_k, interpret):
+    _, _, geglu, normed = PRODUCTS[product]
+    blocks = dict(block_n=block_n, block_k=block_k, interpret=interpret)
+    if normed:
+        return norm_matmul(x, modulation, w, layer, geglu=geglu, **blocks)
+    return matmul_residual(h, w, x, modulation, layer, **blocks)
+
+
+def every_layer(layer_fn, layers: int):
+    """jit of the product for every layer of the stack (one output per layer)."""
+    return jax.jit(lambda *args: tuple(layer_fn(*args, layer) for layer in range(layers)))
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--products", default=",".join(PRODUCTS))
+    parser.add_argument("--blocks", default="16x256,32x256,64x256,32x128,32x512",
+                        help="comma-separated NxK: output columns x inner elements per program step")
+    parser.add_argument("--layers", type=int, default=LAYERS)
+    parser.add_argument("--interpret", action="store_true",
+                        help="run the kernels in Pallas's interpreter (a check on the CPU, not a timing)")
+    parser.add_argument("--results", help="Markdown file to append the table to")
+    args = parser.parse_args(argv)
+    products = args.products.split(",")
+    if unknown := sorted(set(products) - set(PRODUCTS)):
+        raise SystemExit(f"--products: unknown {unknown}; known: {', '.join(PRODUCTS)}")
+    blocks = [tuple(int(v) for v in b.split("x")) for b in args.blocks.split(",")]
+
+    rows = []
+    for product in products:
+        data = inputs(product, args.layers)
+        weight_bytes = data[2][0].size * data[2].dtype.itemsize
+        variants = {"xla": functools.partial(xla_product, product)}
+        for n, k in blocks:
+            variants[f"pallas_{n}x{k}"] = functools.partial(
+                pallas_product, product, block_n=n, block_k=k, interpret=args.interpret
+            )
+        last = args.layers - 1
+        expected = np.asarray(variants["xla"](*data, last), np.float32)
+        base = None
+        for name, layer_fn in variants.items():
+            got = np.asarray(layer_fn(*data, last), np.float32)
+            error = (np.abs(got - expected) / np.maximum(np.abs(expected), 1)).max()
+            if error > TOLERANCE:
+                raise SystemExit(f"{product} {name}: the last layer is {error:.3g} from xla's (tolerance {TOLERANCE})")
+            times = timed(every_layer(layer_fn, args.layers), data, args.repeats)
+            median, p95 = statistics.median(times), float(np.percentile(times, 95))
+            base = median if base is None else base
+            per_layer = median / args.layers
+            print(f"{product} {name}: median {median:.1f} us, per layer {per_layer:.2f} us", flush=True)
+            rows.append([
+                product, name, f"{median:.1f}", f"{p95:.1f}", f"{per_layer:.2f}",
+                f"{weight_bytes / per_layer / 1e3:.0f}", f"{median / base:.3f}", f"{error:.1e}",
+            ])
+    publish(
+        f"Cached-call matrix products of the action expert, {args.layers} layers, pi0.5 size, bf16"
+        + (" (Pallas interpreter)" if args.interpret else ""),
+        f"{provenance()}; {ROWS} rows (batch 1 x 10 tokens); {args.repeats} calls per variant, "
+        f"after {min(5, args.repeats)} of warm-up. GB/s: one layer's weights over the median per layer.",
+        markdown_table(
+            ["product", "variant", "median us:", "P95 us:", "per layer us:", "GB/s:", "ratio to xla:",
+             "max rel diff:"],
+            rows,
+        ),
+        args.results,
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,210 @@
+"""The matrix products of a cached call's layers with their norms and residuals fused in, as
+Pallas kernels: the action expert's rolling and Euler steps, M = B * T rows (10 at pi0.5's
+batch 1), where every product reads a whole weight matrix to make a few rows.
+
+XLA runs each such product as a split-K GEMM whose float32 partials a separate fusion reduces,
+and the norms, the GeGLU and the gated residuals as fusions of their own: 11 kernels a layer
+with the Pallas decode attention (benchmarks/RESULTS.md, "Kernel launches per call"). Here a
+layer is 6, against the stacked weights in place ([L, ...] and the layer's index, as
+`decode_attention` reads the cache):
+
+- `norm_matmul`: adaRMS (or RMS) norm of x, then x @ W (the q/k/v projection), or GeGLU of
+  the two halves of x @ [W_gate | W_up] (the MLP's first product);
+- `matmul_residual`: x + gate * (h @ W) (the attention output projection, the MLP's second
+  product).
+
+Each program makes a [16, block_n] tile of the output over the whole inner dimension in
+block_k steps, so no partials leave the chip; the norm is recomputed by every program from x
+(M rows, read from L2). Rows past M are masked, never read or written.
+
+Weights may be stored in another dtype than the activations: each tile is cast to x's dtype
+on chip, as the einsum path casts its slice. Modulations are one stack per norm [L, M, 3D] (scale, shift, gate), `Modulation`'s
+pre_attention / pre_ffw with the leading axes flattened to rows; a plain RMSNorm is the stack
+(its scale, 0, 1). Numerics: the norm in float32 as `gemma.rms_normalize`, its output rounded
+to the weights' dtype, products accumulated in float32, the GeGLU and the residual formed in
+float32 and rounded once (XLA rounds each product's output first), so results agree with the
+einsum path to the activation dtype's rounding, not bit for bit.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
+
+Array = jax.Array
+
+ROWS = 16  # output rows per program; Triton's smallest dot tile
+BLOCK_N = 32  # output columns per program (the default)
+BLOCK_K = 256  # inner-dimension elements per step (the default)
+RMS_EPS = 1e-6  # gemma.RMS_EPS
+
+
+def _block(size: int, limit: int, what: str) -> int:
+    """The largest power of two <= limit that divides size, at least 16."""
+    block = 1 << (min(size, limit).bit_length() - 1)
+    while block >= 16 and size % block:
+        block //= 2
+    if block < 16:
+        raise ValueError(f"{what} {size} has no power-of-two block of at least 16 that divides it")
+    return block
+
+
+def _tile(ref, row0, m: int, start, size: int, *, layer=None) -> Array:
+    """Rows [row0, row0 + 16) of ref[:, start:start + size] (ref [M, C]; or [L, M, C], of
+    `layer`) in float32; rows >= m read as 0."""
+    valid = (row0 + jnp.arange(ROWS) < m)[:, None]
+    index = (pl.ds(row0, ROWS), pl.ds(start, size))
+    block = ref.at[index] if layer is None else ref.at[(layer, *index)]
+    return plgpu.load(block, mask=valid, other=0).astype(jnp.float32)
+
+
+def _store_tile(ref, row0, m: int, start, value: Array) -> None:
+    valid = (row0 + jnp.arange(ROWS) < m)[:, None]
+    plgpu.store(ref.at[pl.ds(row0, ROWS), pl.ds(start, value.shape[1])], value.astype(ref.dtype), mask=valid)
+
+
+def _norm_matmul_kernel(layer_ref, x_ref, mod_ref, w_ref, out_ref, *, block_n, block_k, geglu):
+    """One program: rows [16 i, 16 i + 16) by columns [block_n j, block_n j + block_n).
+
+    layer_ref [1] int32; x_ref [M, D]; mod_ref [L, M, 3D]; w_ref [L, D, N] (or [L, D, 2N] for
+    the GeGLU, gate columns then up columns); out_ref [M, N].
+    """
+    row0, j = pl.program_id(0) * ROWS, pl.program_id(1)
+    layer = layer_ref[0]
+    m, width = x_ref.shape
+    steps = width // block_k
+    squares = jax.lax.fori_loop(
+        0, steps, lambda s, acc: acc + jnp.sum(jnp.square(_tile(x_ref, row0, m, s * block_k, block_k)), axis=1),
+        jnp.zeros((ROWS,), jnp.float32),
+    )
+    inverse_rms = jax.lax.rsqrt(squares / width + RMS_EPS)[:, None]
+    columns = out_ref.shape[1]
+
+    def step(s, acc):
+        start = s * block_k
+        scale = _tile(mod_ref, row0, m, start, block_k, layer=layer)
+        shift = _tile(mod_ref, row0, m, width + start, block_k, layer=layer)
+        y = (_tile(x_ref, row0, m, start, block_k) * inverse_rms * (1 + scale) + shift).astype(x_ref.dtype)
+        inner = pl.ds(start, block_k)
+        weights = lambda first: w_ref[layer, inner, pl.ds(first, block_n)].astype(x_ref.dtype)  # noqa: E731
+        gate_or_only = acc[0] + plgpu.dot(y, weights(j * block_n))
+        if not geglu:
+            return (gate_or_only,)
+        return gate_or_only, acc[1] + plgpu.dot(y, weights(columns + j * block_n))
+
+    zeros = jnp.zeros((ROWS, block_n), jnp.float32)
+    acc = jax.lax.fori_loop(0, steps, step, (zeros, zeros) if geglu else (zeros,))
+    out = jax.nn.gelu(acc[0], approximate=True) * acc[1] if geglu else acc[0]
+    _store_tile(out_ref, row0, m, j * block_n, out)
+
+
+def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, out_ref, *, block_n, block_k):
+    """One program: rows [16 i, 16 i + 16) by columns [block_n j, block_n j + block_n).
+
+    layer_ref [1] int32; h_ref [M, F]; w_ref [L, F, D]; x_ref [M, D]; mod_ref [L, M, 3D] (the
+    gate is its last D columns); out_ref [M, D].
+    """
+    row0, j = pl.program_id(0) * ROWS, pl.program_id(1)
+    layer = layer_ref[0]
+    m, inner = h_ref.shape
+    width = x_ref.shape[1]
+
+    def step(s, acc):
+        start = s * block_k
+        h = _tile(h_ref, row0, m, start, block_k).astype(x_ref.dtype)
+        w = w_ref[layer, pl.ds(start, block_k), pl.ds(j * block_n, block_n)].astype(x_ref.dtype)
+        return acc + plgpu.dot(h, w)
+
+    acc = jax.lax.fori_loop(0, inner // block_k, step, jnp.zeros((ROWS, block_n), jnp.float32))
+    columns = j * block_n
+    gate = _tile(mod_ref, row0, m, 2 * width + columns, block_n, layer=layer)
+    _store_tile(out_ref, row0, m, columns, _tile(x_ref, row0, m, columns, block_n) + gate * acc)
+
+
+def _check(name: str, x: Array, modulation: Array, w: Array, inner: int, width: int) -> None:
+    if x.ndim != 2:
+        raise ValueError(f"{name}: x must be [M, D], found {x.shape}")
+    if w.ndim != 3 or w.shape[1] != inner:
+        raise ValueError(f"{name}: weights must be [L, {inner}, N], found {w.shape}")
+    expected = (w.shape[0], x.shape[0], 3 * width)
+    if modulation.shape != expected:
+        raise ValueError(f"{name}: modulation must be [L, M, 3D] = {expected}, found {modulation.shape}")
+
+
+def _grid(rows: int, columns: int, block_n: int) -> tuple[int, int]:
+    """(row blocks of 16, column blocks)."""
+    return (-(-rows // ROWS), columns // block_n)
+
+
+def _layer(layer) -> Array:
+    return jnp.reshape(jnp.asarray(layer, jnp.int32), (1,))
+
+
+def norm_matmul(
+    x: Array, modulation: Array, w: Array, layer: Array | int, *, geglu: bool = False,
+    block_n: int = BLOCK_N, block_k: int = BLOCK_K, interpret: bool = False,
+) -> Array:
+    """norm(x) @ w[layer], or GeGLU: gelu_tanh(norm(x) @ W_gate) * (norm(x) @ W_up).
+
+    Args:
+      x: [M, D], the rows of a cached call (B * T; the kernels are for few, 16 a program).
+      modulation: [L, M, 3D], each row's (scale, shift, gate); norm(x) = rms_normalize(x) *
+        (1 + scale) + shift (the gate is `matmul_residual`'s).
+      w: [L, D, N], or [L, D, 2N] with geglu ([gate | up], the serving layout's `gate_up`).
+      layer: the layer of `w` and `modulation`, an int or an int32 scalar (traced in a scan).
+      block_n, block_k: the largest powers of two at most these that divide N and D.
+      interpret: run in Pallas's interpreter (any backend, slow), for checking on the CPU.
+
+    Returns:
+      [M, N] in x's dtype.
+    """
+    rows, width = x.shape[-2:]
+    _check("norm_matmul", x, modulation, w, width, width)
+    columns = w.shape[2] // 2 if geglu else w.shape[2]
+    if geglu and w.shape[2] % 2:
+        raise ValueError(f"norm_matmul: GeGLU weights need an even column count, found {w.shape}")
+    block_n = _block(columns, block_n, "norm_matmul: output columns")
+    block_k = _block(width, block_k, "norm_matmul: width")
+    return pl.pallas_call(
+        functools.partial(_norm_matmul_kernel, block_n=block_n, block_k=block_k, geglu=geglu),
+        out_shape=jax.ShapeDtypeStruct((rows, columns), x.dtype),
+        grid=_grid(rows, columns, block_n),
+        compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=3),
+        interpret=interpret,
+        name="norm_geglu" if geglu else "norm_matmul",
+    )(_layer(layer), x, modulation, w)
+
+
+def matmul_residual(
+    h: Array, w: Array, x: Array, modulation: Array, layer: Array | int, *,
+    block_n: int = BLOCK_N, block_k: int = BLOCK_K, interpret: bool = False,
+) -> Array:
+    """x + gate * (h @ w[layer]), the gate the last third of modulation[layer]'s rows.
+
+    Args:
+      h: [M, F]; w: [L, F, D]; x: [M, D] (the residual stream); modulation [L, M, 3D].
+      layer, block_n, block_k, interpret: as `norm_matmul` (block_k divides F, block_n D).
+
+    Returns:
+      [M, D] in x's dtype.
+    """
+    rows, width = x.shape
+    _check("matmul_residual", x, modulation, w, h.shape[-1], width)
+    if h.shape[0] != rows or w.shape[2] != width:
+        raise ValueError(
+            f"matmul_residual: h [M, F], w [L, F, D], x [M, D] disagree: {h.shape}, {w.shape}, {x.shape}"
+        )
+    block_n = _block(width, block_n, "matmul_residual: width")
+    block_k = _block(h.shape[1], block_k, "matmul_residual: inner dimension")
+    return pl.pallas_call(
+        functools.partial(_matmul_residual_kernel, block_n=block_n, block_k=block_k),
+        out_shape=jax.ShapeDtypeStruct((rows, width), x.dtype),
+        grid=_grid(rows, width, block_n),
+        compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=3),
+        interpret=interpret,
+        name="matmul_residual",
+    )(_layer(layer), h, w, x, modulation)

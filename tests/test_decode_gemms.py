@@ -1,0 +1,137 @@
+"""decode_gemms, run in Pallas's interpreter: the normed products, the GeGLU and the gated
+residuals of a cached call's layers, and the "pallas_layers" model path built on them."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from ravel_jax.config import fixture_config
+from ravel_jax.models import gemma
+from ravel_jax.models.decode_gemms import matmul_residual, norm_matmul
+from ravel_jax.models.gemma import rms_normalize
+from ravel_jax.models.serving import set_attention, to_serving_layout
+
+LAYERS, WIDTH, INNER = 3, 64, 128
+
+
+def operands(rows, columns, seed=0, dtype=jnp.float32):
+    keys = jax.random.split(jax.random.key(seed), 4)
+    x = jax.random.normal(keys[0], (rows, WIDTH)).astype(dtype)
+    modulation = (0.3 * jax.random.normal(keys[1], (LAYERS, rows, 3 * WIDTH))).astype(dtype)
+    w = (jax.random.normal(keys[2], (LAYERS, WIDTH, columns)) / 8).astype(dtype)
+    return x, modulation, w, keys[3]
+
+
+def normed(x, modulation):
+    """gemma.AdaRMSNorm's y for one layer's rows of modulation [M, 3D], in float32."""
+    x, modulation = x.astype(jnp.float32), modulation.astype(jnp.float32)
+    return rms_normalize(x) * (1 + modulation[:, :WIDTH]) + modulation[:, WIDTH : 2 * WIDTH]
+
+
+@pytest.mark.parametrize("rows", [10, 16, 20])  # a part of one row block, one, two
+@pytest.mark.parametrize("layer", [0, 2])
+def test_norm_matmul_is_the_normed_product_of_its_layer(rows, layer):
+    x, modulation, w, _ = operands(rows, 160)  # 160 columns: five blocks of 32
+    out = norm_matmul(x, modulation, w, layer, interpret=True)
+    assert out.shape == (rows, 160) and out.dtype == x.dtype
+    # float32 summation order only (outputs of order 1); another layer's weights move them by ~1.
+    np.testing.assert_allclose(out, normed(x, modulation[layer]) @ w[layer], rtol=0, atol=1e-5)
+
+
+def test_norm_matmul_geglu_gates_the_up_half_with_the_gate_half():
+    x, modulation, w, _ = operands(10, 2 * INNER)
+    out = norm_matmul(x, modulation, w, 1, geglu=True, interpret=True)
+    y = normed(x, modulation[1])
+    gate, up = y @ w[1, :, :INNER], y @ w[1, :, INNER:]
+    assert out.shape == (10, INNER)
+    np.testing.assert_allclose(out, jax.nn.gelu(gate, approximate=True) * up, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("rows", [10, 20])
+def test_matmul_residual_adds_the_gated_product(rows):
+    x, modulation, _, key = operands(rows, WIDTH)
+    h = jax.random.normal(key, (rows, INNER))
+    w = jax.random.normal(jax.random.key(5), (LAYERS, INNER, WIDTH)) / 8
+    out = matmul_residual(h, w, x, modulation, 2, interpret=True)
+    expected = x + modulation[2, :, 2 * WIDTH :] * (h @ w[2])
+    np.testing.assert_allclose(out, expected, rtol=0, atol=1e-5)
+
+
+def test_bfloat16_weights_stored_in_float32_are_cast_on_chip():
+    x, modulation, w, _ = operands(10, 160, seed=3, dtype=jnp.bfloat16)
+    out = norm_matmul(x, modulation, w.astype(jnp.float32), 0, interpret=True)
+    assert out.dtype == jnp.bfloat16
+    y = normed(x, modulation[0]).astype(jnp.bfloat16).astype(jnp.float32)
+    expected = y @ w[0].astype(jnp.float32)
+    # one bf16 rounding of outputs of order 1
+    np.testing.assert_allclose(np.asarray(out, np.float32), expected, rtol=0, atol=2e-2)
+
+
+def test_shapes_that_disagree_are_named():
+    x, modulation, w, _ = operands(10, 160)
+    with pytest.raises(ValueError, match=r"modulation must be \[L, M, 3D\] = \(3, 10, 192\)"):
+        norm_matmul(x, modulation[:, :4], w, 0, interpret=True)
+    with pytest.raises(ValueError, match=r"weights must be \[L, 64, N\]"):
+        norm_matmul(x, modulation, w[:, :32], 0, interpret=True)
+    with pytest.raises(ValueError, match="no power-of-two block of at least 16 that divides it"):
+        norm_matmul(x, modulation, w[:, :, :40], 0, interpret=True)
+    with pytest.raises(ValueError, match=r"matmul_residual: h \[M, F\], w \[L, F, D\], x \[M, D\] disagree"):
+        matmul_residual(jnp.zeros((9, INNER)), jnp.zeros((LAYERS, INNER, WIDTH)), x, modulation, 0, interpret=True)
+
+
+@pytest.fixture(scope="module")
+def models(random_model):
+    """(xla, pallas_layers) fixture-size pi0.5 models in the serving layout, every parameter
+    random (the zero-initialised adaRMS Dense too, so a misplaced modulation would show)."""
+    model = to_serving_layout(random_model(fixture_config(dtype="float32"), scale=0.3))
+    fused = set_attention(nnx.merge(*nnx.split(model)), "pallas_layers", interpret=True)
+    return model, fused
+
+
+def cached_outputs(model, time_per_token: bool):
+    config = model.config
+    obs_keys = jax.random.split(jax.random.key(4), 3)
+    from ravel_jax.observation import Observation
+
+    obs = Observation.zeros(config, 2)
+    images = {k: jax.random.uniform(key, v.shape, minval=-1, maxval=1) for key, (k, v) in zip(obs_keys, obs.images.items())}
+    tokens = jax.random.randint(jax.random.key(9), obs.tokenized_prompt.shape, 0, config.vocab_size)
+    obs = Observation(images, obs.image_masks, obs.state, tokens, obs.tokenized_prompt_mask)
+    x = jax.random.normal(jax.random.key(1), (2, config.action_horizon, config.action_dim))
+    t = jnp.linspace(0.1, 1.0, config.action_horizon)[None].repeat(2, 0) if time_per_token else jnp.array([0.3, 0.8])
+
+    @nnx.jit
+    def run(model):
+        context = model.prefill(obs)
+        return model.velocity(context, None, x, t)
+
+    return np.asarray(run(model))
+
+
+@pytest.mark.parametrize("time_per_token", [True, False])
+def test_pallas_layers_compute_the_cached_call_of_the_einsum_path(models, monkeypatch, time_per_token):
+    """Per-token times (a rolling step's, modulation rows [B, T]) and one time per sample (an
+    Euler step's, rows broadcast over the tokens): the velocity agrees with the XLA layers to
+    float32 summation order, and the layers ran through the kernels."""
+    calls = []
+    kernel = gemma.norm_matmul
+
+    def counted(*args, **kwargs):
+        calls.append(kwargs.get("geglu", False))
+        return kernel(*args, **kwargs)
+
+    monkeypatch.setattr(gemma, "norm_matmul", counted)
+    model, fused = models
+    expected = cached_outputs(model, time_per_token)
+    got = cached_outputs(fused, time_per_token)
+    assert calls == [False, True]  # the layer body, traced once (XLA unrolls it)
+    # velocity values up to ~30 at this weight scale
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_pallas_layers_need_the_serving_layout(random_model):
+    model = set_attention(random_model(fixture_config(dtype="float32")), "pallas_layers", interpret=True)
+    with pytest.raises(ValueError, match="'pallas_layers' needs the serving layout"):
+        cached_outputs(model, True)
