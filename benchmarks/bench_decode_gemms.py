@@ -5,7 +5,7 @@ At pi0.5 size (bf16, 10 rows: batch 1 x 10 tokens, 18 layers of width 1024), eac
 for all 18 layers in one jit, each layer reading its slice of one weight stack, as a rolling
 step does:
 
-  qkv       norm(x) @ W_qkv            [10, 1024] x [1024, 2560]
+  qkv       norm(x) @ W_qkv, RoPE      [10, 1024] x [1024, 2560] (8 q heads, 1 k, 1 v of 256)
   gate_up   GeGLU of norm(x) @ W_gu    [10, 1024] x [1024, 2 x 4096]
   out       x + gate * (h @ W_out)     [10, 2048] x [2048, 1024]
   down      x + gate * (h @ W_down)    [10, 4096] x [4096, 1024]
@@ -34,16 +34,17 @@ import numpy as np
 from bench_decode_attention import timed
 from report import markdown_table, provenance, publish
 
-from ravel_jax.models.decode_gemms import matmul_residual, norm_matmul
-from ravel_jax.models.gemma import rms_normalize
+from ravel_jax.models.decode_gemms import Rope, matmul_residual, norm_matmul
+from ravel_jax.models.gemma import apply_rope, rms_normalize
 
-LAYERS, ROWS, WIDTH, HEADS_WIDTH, MLP = 18, 10, 1024, 2560, 4096
+LAYERS, ROWS, WIDTH, HEADS, HEAD_DIM, MLP = 18, 10, 1024, 8, 256, 4096
+POSITIONS = np.arange(ROWS, dtype=np.int32) + 968  # the suffix after the prefix
 # Of |diff| / max(|xla|, 1). XLA's bf16 GeGLU (three roundings) is itself 2.8e-2 from the float32
 # one, the kernel's 3.9e-3; a wrong layer or column block moves it by ~1.
 TOLERANCE = 5e-2
 # product: (inner dimension, weight columns, GeGLU, normed input)
 PRODUCTS = {
-    "qkv": (WIDTH, HEADS_WIDTH, False, True),
+    "qkv": (WIDTH, (HEADS + 2) * HEAD_DIM, False, True),
     "gate_up": (WIDTH, 2 * MLP, True, True),
     "out": (2 * WIDTH, WIDTH, False, False),
     "down": (MLP, WIDTH, False, False),
@@ -69,6 +70,12 @@ def xla_product(product: str, x, modulation, w, h, layer: int):
         return x + jnp.dot(h, w[layer]) * gate
     y = (rms_normalize(x) * (1 + scale) + shift).astype(x.dtype)
     out = jnp.dot(y, w[layer])
+    if product == "qkv":  # gemma.Attention: RoPE on q and k, q scaled
+        heads = out.reshape(1, ROWS, -1, HEAD_DIM)
+        positions = jnp.asarray(POSITIONS)[None]
+        q = apply_rope(heads[:, :, :HEADS], positions) * jnp.asarray(HEAD_DIM**-0.5, x.dtype)
+        k = apply_rope(heads[:, :, HEADS : HEADS + 1], positions)
+        return jnp.concatenate([q, k, heads[:, :, HEADS + 1 :]], axis=2).reshape(ROWS, -1)
     if not geglu:
         return out
     g, u = jnp.split(out, 2, axis=-1)
@@ -78,6 +85,9 @@ def xla_product(product: str, x, modulation, w, h, layer: int):
 def pallas_product(product: str, x, modulation, w, h, layer: int, *, block_n, block_k, interpret):
     _, _, geglu, normed = PRODUCTS[product]
     blocks = dict(block_n=block_n, block_k=block_k, interpret=interpret)
+    if product == "qkv":
+        rope = Rope(jnp.asarray(POSITIONS), HEAD_DIM, HEADS, 1)
+        return norm_matmul(x, modulation, w, layer, rope=rope, **blocks)
     if normed:
         return norm_matmul(x, modulation, w, layer, geglu=geglu, **blocks)
     return matmul_residual(h, w, x, modulation, layer, **blocks)

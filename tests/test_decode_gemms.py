@@ -1,6 +1,8 @@
 """decode_gemms, run in Pallas's interpreter: the normed products, the GeGLU and the gated
 residuals of a cached call's layers, and the "pallas_layers" model path built on them."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,8 +11,9 @@ from flax import nnx
 
 from ravel_jax.config import fixture_config
 from ravel_jax.models import gemma
-from ravel_jax.models.decode_gemms import matmul_residual, norm_matmul
-from ravel_jax.models.gemma import rms_normalize
+from ravel_jax.models.decode_attention import decode_attention, decode_attention_qkv
+from ravel_jax.models.decode_gemms import Rope, matmul_residual, norm_matmul
+from ravel_jax.models.gemma import apply_rope, rms_normalize
 from ravel_jax.models.serving import set_attention, to_serving_layout
 
 LAYERS, WIDTH, INNER = 3, 64, 128
@@ -59,6 +62,36 @@ def test_matmul_residual_adds_the_gated_product(rows):
     np.testing.assert_allclose(out, expected, rtol=0, atol=1e-5)
 
 
+def test_norm_matmul_rope_rotates_q_and_k_scales_q_and_passes_v():
+    heads, kv_heads, head_dim = 4, 1, 32
+    x, modulation, w, _ = operands(10, (heads + 2 * kv_heads) * head_dim)
+    positions = jnp.arange(10) + 900  # a suffix after a long prefix: large angles
+    out = norm_matmul(x, modulation, w, 2, rope=Rope(positions, head_dim, heads, kv_heads), interpret=True)
+    y = (normed(x, modulation[2]) @ w[2]).reshape(1, 10, heads + 2 * kv_heads, head_dim)
+    q = apply_rope(y[:, :, :heads], positions[None]) * head_dim**-0.5
+    k = apply_rope(y[:, :, heads : heads + kv_heads], positions[None])
+    expected = jnp.concatenate([q, k, y[:, :, heads + kv_heads :]], axis=2).reshape(10, -1)
+    # float32 angles of ~900 rad carry ~5e-5 of rounding; a q head left unscaled or a pair
+    # rotated by another position moves outputs of order 1 by ~0.5.
+    np.testing.assert_allclose(out, expected, rtol=0, atol=1e-4)
+
+
+def test_decode_attention_reads_q_k_v_in_the_projection_rows():
+    b, t, heads, kv_heads, h, cache_len = 2, 10, 4, 2, 32, 100
+    keys = jax.random.split(jax.random.key(2), 3)
+    qkv = jax.random.normal(keys[0], (b, t, (heads + 2 * kv_heads) * h))
+    cache = jax.random.normal(keys[1], (3, b, 2, cache_len, kv_heads, h))
+    valid = jax.random.uniform(keys[2], (b, cache_len)) > 0.3
+    mask = jnp.concatenate([jnp.broadcast_to(valid[:, None], (b, t, cache_len)), jnp.ones((b, t, t), bool)], -1)
+    out = decode_attention_qkv(qkv, cache, 1, mask, heads, interpret=True)
+    split = qkv.reshape(b, t, heads + 2 * kv_heads, h)
+    q, k, v = split[:, :, :heads], split[:, :, heads : heads + kv_heads], split[:, :, heads + kv_heads :]
+    expected = decode_attention(q, cache, 1, k, v, mask, interpret=True)
+    np.testing.assert_allclose(out, expected, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match=r"qkv must be \[2, 10, \(N \+ 2K\) H\] = 256 columns for N = 4"):
+        decode_attention_qkv(qkv[..., :-h], cache, 1, mask, heads, interpret=True)
+
+
 def test_bfloat16_weights_stored_in_float32_are_cast_on_chip():
     x, modulation, w, _ = operands(10, 160, seed=3, dtype=jnp.bfloat16)
     out = norm_matmul(x, modulation, w.astype(jnp.float32), 0, interpret=True)
@@ -81,11 +114,20 @@ def test_shapes_that_disagree_are_named():
         matmul_residual(jnp.zeros((9, INNER)), jnp.zeros((LAYERS, INNER, WIDTH)), x, modulation, 0, interpret=True)
 
 
+def wide_heads_config():
+    """The fixture config with heads of 32 (pallas_layers pairs 16 columns half a head apart)."""
+    config = fixture_config(dtype="float32")
+    return config.replace(
+        vlm=dataclasses.replace(config.vlm, head_dim=32), expert=dataclasses.replace(config.expert, head_dim=32)
+    )
+
+
 @pytest.fixture(scope="module")
 def models(random_model):
-    """(xla, pallas_layers) fixture-size pi0.5 models in the serving layout, every parameter
-    random (the zero-initialised adaRMS Dense too, so a misplaced modulation would show)."""
-    model = to_serving_layout(random_model(fixture_config(dtype="float32"), scale=0.3))
+    """(xla, pallas_layers) fixture-size pi0.5 models (heads of 32) in the serving layout, every
+    parameter random (the zero-initialised adaRMS Dense too, so a misplaced modulation would
+    show)."""
+    model = to_serving_layout(random_model(wide_heads_config(), scale=0.3))
     fused = set_attention(nnx.merge(*nnx.split(model)), "pallas_layers", interpret=True)
     return model, fused
 
@@ -131,7 +173,10 @@ def test_pallas_layers_compute_the_cached_call_of_the_einsum_path(models, monkey
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
 
 
-def test_pallas_layers_need_the_serving_layout(random_model):
-    model = set_attention(random_model(fixture_config(dtype="float32")), "pallas_layers", interpret=True)
+def test_pallas_layers_need_the_serving_layout_and_heads_of_32(random_model):
+    model = set_attention(random_model(wide_heads_config()), "pallas_layers", interpret=True)
     with pytest.raises(ValueError, match="'pallas_layers' needs the serving layout"):
         cached_outputs(model, True)
+    narrow = to_serving_layout(random_model(fixture_config(dtype="float32")))
+    with pytest.raises(ValueError, match="needs a head dim of at least 32 .* found 16"):
+        cached_outputs(set_attention(narrow, "pallas_layers", interpret=True), True)

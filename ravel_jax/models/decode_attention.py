@@ -28,6 +28,7 @@ with the einsum path to the value dtype's rounding, not bit for bit.
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -45,20 +46,51 @@ def _round_up(n: int, m: int) -> int:
     return -(-n // m) * m
 
 
+class QkvRows(NamedTuple):
+    """Where the kernel finds q and the new keys and values when they come as the q/k/v
+    projection's rows [B * T, (N + 2K) H] (RoPE applied, q scaled: `decode_gemms.norm_matmul`
+    with `Rope`) instead of packed per KV head: T tokens per batch row, N query heads."""
+
+    tokens: int
+    heads: int
+
+
 def _kernel(
     layer_ref, new_ref, kv_ref, bias_ref, acc_ref, max_ref, sum_ref,
-    *, cache_len: int, block: int, new_len: int,
+    *, cache_len: int, block: int, new_len: int, qkv_rows: QkvRows | None,
 ):
     """One program: rows [16 r, 16 r + 16) of KV head k of batch b against key block j.
 
     layer_ref [1] int32; new_ref [B, K, R + 2 Tn, H], per KV head its R query rows, then its
-    Tn new keys and Tn new values; kv_ref [L, B, 2, P, K, H] (the cache stack); bias_ref
-    [B, R, P + Tn] float32 (0 where a row may attend, MASK_VALUE elsewhere); acc_ref
-    [B, K, J, R, H], max_ref and sum_ref [B, K, J, R], float32.
+    Tn new keys and Tn new values (or, with qkv_rows, the projection's rows [B T, (N + 2K) H]);
+    kv_ref [L, B, 2, P, K, H] (the cache stack); bias_ref [B, R, P + Tn] float32 (0 where a row
+    may attend, MASK_VALUE elsewhere); acc_ref [B, K, J, R, H], max_ref and sum_ref
+    [B, K, J, R], float32.
     """
     b, k, r, j = pl.program_id(0), pl.program_id(1), pl.program_id(2), pl.program_id(3)
     rows = pl.ds(r * ROWS, ROWS)
-    q = new_ref[b, k, rows, :]  # [16, H]
+    head_dim = kv_ref.shape[-1]
+    if qkv_rows is None:
+        q = new_ref[b, k, rows, :]  # [16, H]
+        keys = new_ref.shape[2] - 2 * new_len
+
+        def new_block(which):  # 0: the new keys, 1: the new values
+            return new_ref[b, k, pl.ds(keys + which * new_len, new_len), :]
+    else:
+        # Query row r = t G + g is head k G + g of token t: a gather from the projection's rows.
+        tokens, heads = qkv_rows
+        groups = heads // kv_ref.shape[4]
+        row = r * ROWS + jnp.arange(ROWS)
+        token = jnp.minimum(row // groups, tokens - 1)
+        columns = (k * groups + row % groups)[:, None] * head_dim + jnp.arange(head_dim)[None, :]
+        q = plgpu.load(new_ref.at[(b * tokens + token)[:, None] + 0 * columns, columns])
+        first = b * tokens
+        valid = (jnp.arange(new_len) < tokens)[:, None]
+
+        def new_block(which):
+            head = heads + which * kv_ref.shape[4] + k
+            tile = new_ref.at[pl.ds(first, new_len), pl.ds(head * head_dim, head_dim)]
+            return plgpu.load(tile, mask=valid, other=0)
     cached_blocks = pl.cdiv(cache_len, block)
 
     def attend(k_block, v_block, bias):
@@ -82,9 +114,8 @@ def _kernel(
 
     @pl.when(j == cached_blocks)
     def _new():
-        keys = new_ref.shape[2] - 2 * new_len
         bias = bias_ref[b, rows, pl.ds(cache_len, new_len)]
-        attend(new_ref[b, k, pl.ds(keys, new_len), :], new_ref[b, k, pl.ds(keys + new_len, new_len), :], bias)
+        attend(new_block(0), new_block(1), bias)
 
 
 def _join_kernel(acc_ref, max_ref, sum_ref, out_ref):
@@ -113,6 +144,62 @@ def _join_kernel(acc_ref, max_ref, sum_ref, out_ref):
     out_ref[b, k, rows, :] = (numerator / denominator[:, None]).astype(out_ref.dtype)
 
 
+def _check_cache(cache: Array, b: int, t: int, h: int, mask: Array, keys_per_block: int) -> None:
+    if cache.ndim != 6 or cache.shape[1:3] != (b, 2) or cache.shape[-1] != h:
+        raise ValueError(f"decode_attention cache: expected [L, {b}, 2, P, K, {h}], found {cache.shape}")
+    cache_len = cache.shape[3]
+    if mask.shape != (b, t, cache_len + t):
+        raise ValueError(f"decode_attention mask: expected {(b, t, cache_len + t)}, found {mask.shape}")
+    if keys_per_block < ROWS or keys_per_block & (keys_per_block - 1):
+        raise ValueError(f"keys_per_block must be a power of two >= {ROWS}, got {keys_per_block}")
+    if cache_len < ROWS:
+        raise ValueError(f"decode_attention needs a cached prefix of at least {ROWS} keys, found {cache_len}")
+
+
+def _attend(new, cache, layer, mask, heads, out_dtype, keys_per_block, interpret, qkv_rows):
+    """The two kernels over `new` (packed, or the projection's rows with `qkv_rows`) ->
+    [B, T, N, H] in out_dtype."""
+    b, t = mask.shape[:2]
+    cache_len, kv_heads, h = cache.shape[3:]
+    groups = heads // kv_heads
+    rows, rows_padded = t * groups, _round_up(t * groups, ROWS)
+    new_padded = _round_up(t, ROWS)
+    block = keys_per_block if cache_len >= keys_per_block else ROWS
+    key_blocks = -(-cache_len // block) + 1
+    # bias [B, R, P + Tn]: each query's mask row, repeated for its G heads; padding masked.
+    bias = jnp.where(mask, 0.0, MASK_VALUE).astype(jnp.float32)
+    bias = jnp.pad(bias, ((0, 0), (0, 0), (0, new_padded - t)), constant_values=MASK_VALUE)
+    bias = jnp.repeat(bias, groups, axis=1)
+    bias = jnp.pad(bias, ((0, 0), (0, rows_padded - rows), (0, 0)), constant_values=MASK_VALUE)
+    layer = jnp.reshape(jnp.asarray(layer, jnp.int32), (1,))
+
+    partial = jax.ShapeDtypeStruct((b, kv_heads, key_blocks, rows_padded), jnp.float32)
+    partials = pl.pallas_call(
+        functools.partial(
+            _kernel, cache_len=cache_len, block=block, new_len=new_padded, qkv_rows=qkv_rows
+        ),
+        out_shape=(
+            jax.ShapeDtypeStruct((b, kv_heads, key_blocks, rows_padded, h), jnp.float32),
+            partial,
+            partial,
+        ),
+        grid=(b, kv_heads, rows_padded // ROWS, key_blocks),
+        compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=1),
+        interpret=interpret,
+        name="decode_attention",
+    )(layer, new, cache, bias)
+    out = pl.pallas_call(
+        _join_kernel,
+        out_shape=jax.ShapeDtypeStruct((b, kv_heads, rows_padded, h), out_dtype),
+        grid=(b, kv_heads, rows_padded // ROWS),
+        compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=1),
+        interpret=interpret,
+        name="decode_attention_join",
+    )(*partials)
+    out = out[:, :, :rows].reshape(b, kv_heads, t, groups, h).transpose(0, 2, 1, 3, 4)
+    return out.reshape(b, t, heads, h)
+
+
 def decode_attention(
     q: Array, cache: Array, layer: Array | int, k_new: Array, v_new: Array, mask: Array,
     *, keys_per_block: int = KEYS, interpret: bool = False,
@@ -136,26 +223,16 @@ def decode_attention(
       [B, T, N, H] in q's dtype.
     """
     b, t, n, h = q.shape
-    if cache.ndim != 6 or cache.shape[1:3] != (b, 2) or cache.shape[-1] != h:
-        raise ValueError(f"decode_attention cache: expected [L, {b}, 2, P, K, {h}], found {cache.shape}")
-    cache_len, kv_heads = cache.shape[3:5]
-    if mask.shape != (b, t, cache_len + t):
-        raise ValueError(f"decode_attention mask: expected {(b, t, cache_len + t)}, found {mask.shape}")
+    _check_cache(cache, b, t, h, mask, keys_per_block)
+    kv_heads = cache.shape[4]
     if k_new.shape != (b, t, kv_heads, h) or v_new.shape != k_new.shape:
         raise ValueError(
             f"decode_attention: k_new and v_new must be {(b, t, kv_heads, h)}; found "
             f"{k_new.shape}, {v_new.shape}"
         )
-    if keys_per_block < ROWS or keys_per_block & (keys_per_block - 1):
-        raise ValueError(f"keys_per_block must be a power of two >= {ROWS}, got {keys_per_block}")
-    if cache_len < ROWS:
-        raise ValueError(f"decode_attention needs a cached prefix of at least {ROWS} keys, found {cache_len}")
     groups = n // kv_heads
     rows, rows_padded = t * groups, _round_up(t * groups, ROWS)
     new_padded = _round_up(t, ROWS)
-    block = keys_per_block if cache_len >= keys_per_block else ROWS
-    key_blocks = -(-cache_len // block) + 1
-
     # Per KV head: its query rows r = t * G + g, then its new keys and values, each padded, in
     # one array [B, K, R + 2 Tn, H] (one XLA fusion makes it, where three arrays take three).
     q_rows = q.reshape(b, t, kv_heads, groups, h).transpose(0, 2, 1, 3, 4).reshape(b, kv_heads, rows, h)
@@ -168,33 +245,24 @@ def decode_attention(
         ],
         axis=2,
     )
-    # bias [B, R, P + Tn]: each query's mask row, repeated for its G heads; padding masked.
-    bias = jnp.where(mask, 0.0, MASK_VALUE).astype(jnp.float32)
-    bias = jnp.pad(bias, ((0, 0), (0, 0), (0, new_padded - t)), constant_values=MASK_VALUE)
-    bias = jnp.repeat(bias, groups, axis=1)
-    bias = jnp.pad(bias, ((0, 0), (0, rows_padded - rows), (0, 0)), constant_values=MASK_VALUE)
-    layer = jnp.reshape(jnp.asarray(layer, jnp.int32), (1,))
+    return _attend(new, cache, layer, mask, n, q.dtype, keys_per_block, interpret, None)
 
-    partial = jax.ShapeDtypeStruct((b, kv_heads, key_blocks, rows_padded), jnp.float32)
-    partials = pl.pallas_call(
-        functools.partial(_kernel, cache_len=cache_len, block=block, new_len=new_padded),
-        out_shape=(
-            jax.ShapeDtypeStruct((b, kv_heads, key_blocks, rows_padded, h), jnp.float32),
-            partial,
-            partial,
-        ),
-        grid=(b, kv_heads, rows_padded // ROWS, key_blocks),
-        compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=1),
-        interpret=interpret,
-        name="decode_attention",
-    )(layer, new, cache, bias)
-    out = pl.pallas_call(
-        _join_kernel,
-        out_shape=jax.ShapeDtypeStruct((b, kv_heads, rows_padded, h), q.dtype),
-        grid=(b, kv_heads, rows_padded // ROWS),
-        compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=1),
-        interpret=interpret,
-        name="decode_attention_join",
-    )(*partials)
-    out = out[:, :, :rows].reshape(b, kv_heads, t, groups, h).transpose(0, 2, 1, 3, 4)
-    return out.reshape(b, t, n, h)
+
+def decode_attention_qkv(
+    qkv: Array, cache: Array, layer: Array | int, mask: Array, heads: int,
+    *, keys_per_block: int = KEYS, interpret: bool = False,
+) -> Array:
+    """`decode_attention` of q and the new keys and values as one projection's rows, read in
+    place: qkv [B, T, (N + 2K) H] (q heads, then k, then v; RoPE applied, q scaled by H^-0.5,
+    as `ravel_jax.models.decode_gemms.norm_matmul` with `Rope` makes them), heads = N; the
+    other arguments and the result as `decode_attention`'s, in qkv's dtype."""
+    b, t, width = qkv.shape
+    kv_heads, h = cache.shape[4:]
+    _check_cache(cache, b, t, h, mask, keys_per_block)
+    if width != (heads + 2 * kv_heads) * h:
+        raise ValueError(
+            f"decode_attention_qkv: qkv must be [{b}, {t}, (N + 2K) H] = {(heads + 2 * kv_heads) * h} "
+            f"columns for N = {heads} query heads, found {qkv.shape}"
+        )
+    rows = qkv.reshape(b * t, width).astype(cache.dtype)
+    return _attend(rows, cache, layer, mask, heads, qkv.dtype, keys_per_block, interpret, QkvRows(t, heads))

@@ -29,6 +29,7 @@ einsum path to the activation dtype's rounding, not bit for bit.
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -41,6 +42,7 @@ ROWS = 16  # output rows per program; Triton's smallest dot tile
 BLOCK_N = 32  # output columns per program (the default)
 BLOCK_K = 256  # inner-dimension elements per step (the default)
 RMS_EPS = 1e-6  # gemma.RMS_EPS
+ROPE_MAX_WAVELENGTH = 10_000  # gemma.ROPE_MAX_WAVELENGTH
 
 
 def _block(size: int, limit: int, what: str) -> int:
@@ -67,12 +69,28 @@ def _store_tile(ref, row0, m: int, start, value: Array) -> None:
     plgpu.store(ref.at[pl.ds(row0, ROWS), pl.ds(start, value.shape[1])], value.astype(ref.dtype), mask=valid)
 
 
-def _norm_matmul_kernel(layer_ref, x_ref, mod_ref, w_ref, out_ref, *, block_n, block_k, geglu):
-    """One program: rows [16 i, 16 i + 16) by columns [block_n j, block_n j + block_n).
+class Rope(NamedTuple):
+    """What `norm_matmul` needs to apply RoPE to q/k/v columns: positions [M] int32 (each
+    row's), the head dim H, and the leading heads of the columns that are q (rotated and scaled
+    by H^-0.5, as `gemma.Attention`) and k (rotated); the heads after them (v) pass as they are."""
 
-    layer_ref [1] int32; x_ref [M, D]; mod_ref [L, M, 3D]; w_ref [L, D, N] (or [L, D, 2N] for
-    the GeGLU, gate columns then up columns); out_ref [M, N].
+    positions: Array
+    head_dim: int
+    q_heads: int
+    k_heads: int
+
+
+def _norm_matmul_kernel(layer_ref, x_ref, mod_ref, w_ref, *refs, block_n, block_k, epilogue, rope):
+    """One program: rows [16 i, 16 i + 16) by output column block j.
+
+    layer_ref [1] int32; x_ref [M, D]; mod_ref [L, M, 3D]; w_ref [L, D, C]; with RoPE a
+    positions_ref [M] int32; out_ref [M, N]. Columns made per program, by `epilogue`:
+      "plain": [block_n j, block_n j + block_n) of C = N;
+      "geglu": block j of the gate half and of the up half of C = 2N, out = gelu(gate) * up;
+      "rope": block j of the pairs (c, c + H / 2) within each head's H columns, C = N, each
+        pair rotated by its row's position (`gemma.apply_rope`) where the head is q or k.
     """
+    *positions_ref, out_ref = refs
     row0, j = pl.program_id(0) * ROWS, pl.program_id(1)
     layer = layer_ref[0]
     m, width = x_ref.shape
@@ -82,7 +100,14 @@ def _norm_matmul_kernel(layer_ref, x_ref, mod_ref, w_ref, out_ref, *, block_n, b
         jnp.zeros((ROWS,), jnp.float32),
     )
     inverse_rms = jax.lax.rsqrt(squares / width + RMS_EPS)[:, None]
-    columns = out_ref.shape[1]
+    if epilogue == "plain":
+        starts = (j * block_n,)
+    elif epilogue == "geglu":
+        starts = (j * block_n, out_ref.shape[1] + j * block_n)
+    else:
+        half = rope.head_dim // 2
+        head, within = j // (half // block_n), (j % (half // block_n)) * block_n
+        starts = (head * rope.head_dim + within, head * rope.head_dim + within + half)
 
     def step(s, acc):
         start = s * block_k
@@ -90,16 +115,32 @@ def _norm_matmul_kernel(layer_ref, x_ref, mod_ref, w_ref, out_ref, *, block_n, b
         shift = _tile(mod_ref, row0, m, width + start, block_k, layer=layer)
         y = (_tile(x_ref, row0, m, start, block_k) * inverse_rms * (1 + scale) + shift).astype(x_ref.dtype)
         inner = pl.ds(start, block_k)
-        weights = lambda first: w_ref[layer, inner, pl.ds(first, block_n)].astype(x_ref.dtype)  # noqa: E731
-        gate_or_only = acc[0] + plgpu.dot(y, weights(j * block_n))
-        if not geglu:
-            return (gate_or_only,)
-        return gate_or_only, acc[1] + plgpu.dot(y, weights(columns + j * block_n))
+        return tuple(
+            a + plgpu.dot(y, w_ref[layer, inner, pl.ds(first, block_n)].astype(x_ref.dtype))
+            for a, first in zip(acc, starts)
+        )
 
-    zeros = jnp.zeros((ROWS, block_n), jnp.float32)
-    acc = jax.lax.fori_loop(0, steps, step, (zeros, zeros) if geglu else (zeros,))
-    out = jax.nn.gelu(acc[0], approximate=True) * acc[1] if geglu else acc[0]
-    _store_tile(out_ref, row0, m, j * block_n, out)
+    zeros = tuple(jnp.zeros((ROWS, block_n), jnp.float32) for _ in starts)
+    acc = jax.lax.fori_loop(0, steps, step, zeros)
+    if epilogue == "plain":
+        _store_tile(out_ref, row0, m, starts[0], acc[0])
+    elif epilogue == "geglu":
+        _store_tile(out_ref, row0, m, starts[0], jax.nn.gelu(acc[0], approximate=True) * acc[1])
+    else:
+        valid = row0 + jnp.arange(ROWS) < m
+        positions = plgpu.load(positions_ref[0].at[pl.ds(row0, ROWS)], mask=valid, other=0)
+        exponents = (2.0 / rope.head_dim) * (within + jnp.arange(block_n)).astype(jnp.float32)
+        radians = positions.astype(jnp.float32)[:, None] / jnp.power(ROPE_MAX_WAVELENGTH, exponents)[None, :]
+        sin, cos = jnp.sin(radians), jnp.cos(radians)
+
+        def store(first, second, scale=1.0):
+            _store_tile(out_ref, row0, m, starts[0], first * scale)
+            _store_tile(out_ref, row0, m, starts[1], second * scale)
+
+        rotated = (acc[0] * cos - acc[1] * sin, acc[1] * cos + acc[0] * sin)
+        pl.when(head < rope.q_heads)(lambda: store(*rotated, rope.head_dim**-0.5))
+        pl.when((head >= rope.q_heads) & (head < rope.q_heads + rope.k_heads))(lambda: store(*rotated))
+        pl.when(head >= rope.q_heads + rope.k_heads)(lambda: store(*acc))
 
 
 def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, out_ref, *, block_n, block_k):
@@ -135,9 +176,8 @@ def _check(name: str, x: Array, modulation: Array, w: Array, inner: int, width: 
         raise ValueError(f"{name}: modulation must be [L, M, 3D] = {expected}, found {modulation.shape}")
 
 
-def _grid(rows: int, columns: int, block_n: int) -> tuple[int, int]:
-    """(row blocks of 16, column blocks)."""
-    return (-(-rows // ROWS), columns // block_n)
+def _row_blocks(rows: int) -> int:
+    return -(-rows // ROWS)
 
 
 def _layer(layer) -> Array:
@@ -146,17 +186,21 @@ def _layer(layer) -> Array:
 
 def norm_matmul(
     x: Array, modulation: Array, w: Array, layer: Array | int, *, geglu: bool = False,
-    block_n: int = BLOCK_N, block_k: int = BLOCK_K, interpret: bool = False,
+    rope: Rope | None = None, block_n: int = BLOCK_N, block_k: int = BLOCK_K, interpret: bool = False,
 ) -> Array:
-    """norm(x) @ w[layer], or GeGLU: gelu_tanh(norm(x) @ W_gate) * (norm(x) @ W_up).
+    """norm(x) @ w[layer]; or GeGLU, gelu_tanh(norm(x) @ W_gate) * (norm(x) @ W_up); or the
+    q/k/v projection with RoPE applied to q and k and q scaled by H^-0.5.
 
     Args:
       x: [M, D], the rows of a cached call (B * T; the kernels are for few, 16 a program).
       modulation: [L, M, 3D], each row's (scale, shift, gate); norm(x) = rms_normalize(x) *
         (1 + scale) + shift (the gate is `matmul_residual`'s).
-      w: [L, D, N], or [L, D, 2N] with geglu ([gate | up], the serving layout's `gate_up`).
+      w: [L, D, N], or [L, D, 2N] with geglu ([gate | up], the serving layout's `gate_up`);
+        with rope, N = heads x H (the serving layout's `qkv_proj`: q heads, k heads, v heads).
       layer: the layer of `w` and `modulation`, an int or an int32 scalar (traced in a scan).
-      block_n, block_k: the largest powers of two at most these that divide N and D.
+      geglu, rope: the epilogue (at most one).
+      block_n, block_k: the largest powers of two at most these that divide N (with rope, H / 2)
+        and D.
       interpret: run in Pallas's interpreter (any backend, slow), for checking on the CPU.
 
     Returns:
@@ -164,19 +208,34 @@ def norm_matmul(
     """
     rows, width = x.shape[-2:]
     _check("norm_matmul", x, modulation, w, width, width)
+    if geglu and rope is not None:
+        raise ValueError("norm_matmul: GeGLU or RoPE, not both")
     columns = w.shape[2] // 2 if geglu else w.shape[2]
     if geglu and w.shape[2] % 2:
         raise ValueError(f"norm_matmul: GeGLU weights need an even column count, found {w.shape}")
-    block_n = _block(columns, block_n, "norm_matmul: output columns")
+    operands = [_layer(layer), x, modulation, w]
+    if rope is not None:
+        if columns % rope.head_dim or rope.head_dim % 2:
+            raise ValueError(f"norm_matmul: {columns} columns are not whole heads of {rope.head_dim}")
+        if rope.positions.shape != (rows,):
+            raise ValueError(f"norm_matmul: RoPE positions must be [M] = [{rows}], found {rope.positions.shape}")
+        block_n = _block(rope.head_dim // 2, block_n, "norm_matmul: half head dim")
+        blocks = columns // (2 * block_n)
+        operands.append(rope.positions.astype(jnp.int32))
+        rope = rope._replace(positions=None)
+    else:
+        block_n = _block(columns, block_n, "norm_matmul: output columns")
+        blocks = columns // block_n
     block_k = _block(width, block_k, "norm_matmul: width")
+    epilogue = "geglu" if geglu else "plain" if rope is None else "rope"
     return pl.pallas_call(
-        functools.partial(_norm_matmul_kernel, block_n=block_n, block_k=block_k, geglu=geglu),
+        functools.partial(_norm_matmul_kernel, block_n=block_n, block_k=block_k, epilogue=epilogue, rope=rope),
         out_shape=jax.ShapeDtypeStruct((rows, columns), x.dtype),
-        grid=_grid(rows, columns, block_n),
+        grid=(_row_blocks(rows), blocks),
         compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=3),
         interpret=interpret,
-        name="norm_geglu" if geglu else "norm_matmul",
-    )(_layer(layer), x, modulation, w)
+        name=f"norm_{epilogue}",
+    )(*operands)
 
 
 def matmul_residual(
@@ -203,7 +262,7 @@ def matmul_residual(
     return pl.pallas_call(
         functools.partial(_matmul_residual_kernel, block_n=block_n, block_k=block_k),
         out_shape=jax.ShapeDtypeStruct((rows, width), x.dtype),
-        grid=_grid(rows, width, block_n),
+        grid=(_row_blocks(rows), width // block_n),
         compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=3),
         interpret=interpret,
         name="matmul_residual",

@@ -28,8 +28,8 @@ import numpy as np
 from flax import nnx
 
 from ravel_jax.config import GemmaConfig
-from ravel_jax.models.decode_attention import MASK_VALUE, decode_attention
-from ravel_jax.models.decode_gemms import matmul_residual, norm_matmul
+from ravel_jax.models.decode_attention import MASK_VALUE, decode_attention, decode_attention_qkv
+from ravel_jax.models.decode_gemms import Rope, matmul_residual, norm_matmul
 from ravel_jax.models.linear import Dense, lecun_normal, zeros
 from ravel_jax.models.scan import scan_layer_range, scan_layers
 
@@ -400,10 +400,11 @@ class Layers(nnx.Module):
 
     def cached_layer(self, index, xs, positions, mask, modulation_rows, cache: LayerCache):
         """Layer `index` of a cached call with one expert present, as six Pallas kernels: the
-        normed q/k/v projection, `decode_attention`'s two, the output projection with its gated
-        residual, the normed GeGLU product and the MLP's second product with its residual
-        (`ravel_jax.models.decode_gemms`). Called on the whole stack (not a slice), so that the
-        kernels read the layer's weights in place.
+        normed q/k/v projection with RoPE, `decode_attention_qkv`'s two (reading q, k and v in
+        the projection's rows), the output projection with its gated residual, the normed GeGLU
+        product and the MLP's second product with its residual (`ravel_jax.models.decode_gemms`).
+        Called on the whole stack (not a slice), so that the kernels read the layer's weights in
+        place.
 
         xs: per expert, [B, T, D] for the one present, None for the others; modulation_rows:
         that expert's (pre-attention, pre-ffw) modulation stacks [L, B * T, 3D]
@@ -418,19 +419,22 @@ class Layers(nnx.Module):
                 "attention 'pallas_layers' needs the serving layout's fused weights "
                 "(ravel_jax.models.serving.to_serving_layout)"
             )
+        if attn.head_dim < 32:
+            raise ValueError(
+                f"attention 'pallas_layers' needs a head dim of at least 32 (RoPE pairs a program's "
+                f"16 columns with the 16 half a head away), found {attn.head_dim}"
+            )
         x = xs[i]
         b, t, width = x.shape
         rows = x.reshape(b * t, width)
         interpret = attn.interpret
         attention_rows, ffw_rows = modulation_rows
-        projected = norm_matmul(rows, attention_rows, qkv_proj.w[...], index, interpret=interpret)
-        projected = projected.reshape(b, t, -1, attn.head_dim)
-        heads = projected.shape[2] - 2 * attn.num_kv_heads
-        k, v = jnp.split(projected[:, :, heads:], 2, axis=2)
-        q = apply_rope(projected[:, :, :heads], positions)
-        q = q * jnp.asarray(attn.head_dim**-0.5, q.dtype)
-        k = apply_rope(k, positions)
-        encoded = decode_attention(q, cache.stack, cache.layer, k, v, mask, interpret=interpret)
+        heads = qkv_proj.w.shape[-1] // attn.head_dim - 2 * attn.num_kv_heads
+        rope = Rope(positions.reshape(b * t), attn.head_dim, heads, attn.num_kv_heads)
+        projected = norm_matmul(rows, attention_rows, qkv_proj.w[...], index, rope=rope, interpret=interpret)
+        projected = projected.reshape(b, t, -1)
+        encoded = decode_attention_qkv(projected, cache.stack, cache.layer, mask, heads, interpret=interpret)
+        k, v = jnp.split(projected.reshape(b, t, -1, attn.head_dim)[:, :, heads:], 2, axis=2)
         out_w = attn._out(i).w[...]
         out_w = out_w.reshape(out_w.shape[0], -1, out_w.shape[-1])  # [L, N H, D]
         rows = matmul_residual(encoded.reshape(b * t, -1), out_w, rows, attention_rows, index, interpret=interpret)
