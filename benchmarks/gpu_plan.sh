@@ -9,7 +9,8 @@
 # cuBLAS prefill. Part F: the prefill against a baseline tree in the same lease. Part G: the
 # Pallas decode attention, alone and in the step against xla attention, and the pallas step's
 # profile (the step rows only: about 350 s). Part H: the step with the Pallas layers against
-# xla attention, then the layers' products alone over block sizes (about 300 s).
+# xla and pallas attention, the layers' products alone over block sizes, and the Pallas layers'
+# profile (about 540 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
@@ -89,15 +90,17 @@ case $part in
         step profile_pallas 90 profile_rolling.py --layout serving --attention pallas --steps 10 \
             --top 20 --results "$out/profile_pallas.md"
         ;;
-    H)  # the Pallas layers (six kernels a layer; 138 launches a step against 318): the step
-        # under xla and pallas_layers, each in its own process, then the four products alone
-        # over block sizes
+    H)  # the Pallas layers (six kernels a layer; 138 launches a step against 228 and 318): the
+        # step under xla, pallas and pallas_layers, each in its own process, the four products
+        # alone over block sizes, then the pallas_layers step's profile
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step variants 200 rolling_variants.py --rows rolling_step,rolling_step_table \
-            --repeats 300 --timeout 95 --variant xla=serving \
+        step variants 300 rolling_variants.py --rows rolling_step,rolling_step_table \
+            --repeats 300 --timeout 95 --variant xla=serving --variant pallas=serving/pallas \
             --variant pallas_layers=serving/pallas_layers --results "$out/variants.md"
-        step decode_gemms 100 bench_decode_gemms.py --repeats 200 \
-            --blocks 16x256,32x256,32x512 --results "$out/decode_gemms.md"
+        step decode_gemms 150 bench_decode_gemms.py --repeats 200 \
+            --blocks 16x256,32x256,64x256,32x512 --results "$out/decode_gemms.md"
+        step profile_pallas_layers 90 profile_rolling.py --layout serving --attention pallas_layers \
+            --steps 10 --top 20 --results "$out/profile_pallas_layers.md"
         ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"

@@ -369,13 +369,16 @@ class RollingPolicy:
         (`ravel_jax.models.serving`), the faster form on a GPU (H200: rolling step 1.38 against
         2.09 ms, encode_context 16.8 against 18.2 ms, benchmarks/RESULTS.md); it holds a second
         copy of the attention and MLP weights while the caller keeps `model`.
-        `attention`: "xla" (openpi's numerics), "cudnn" or "pallas" (fused kernels, NVIDIA
-        GPUs only; `ravel_jax.models.serving.set_attention`). The caller's `model` is left as
+        `attention`: "xla" (openpi's numerics), "cudnn", "pallas" or "pallas_layers" (fused
+        kernels, NVIDIA GPUs only; the last with the serving layout;
+        `ravel_jax.models.serving.set_attention`). The caller's `model` is left as
         it is.
         `prefill_gemms`: how the prefill executable's matrix products are compiled on a GPU,
         one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout)`."""
         if layout not in ("serving", "stacked"):
             raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
+        if attention == "pallas_layers" and layout != "serving":
+            raise ValueError("attention 'pallas_layers' reads the serving layout's fused weights: pass layout='serving'")
         prefill_gemms = default_prefill_gemms(layout) if prefill_gemms is None else prefill_gemms
         if prefill_gemms not in PREFILL_GEMMS:
             raise ValueError(f"prefill_gemms must be one of {PREFILL_GEMMS}, got {prefill_gemms!r}")

@@ -85,6 +85,8 @@ def test_attention_choice_is_checked_and_leaves_the_callers_model(model):
     assert served.PaliGemma.llm.layers.attn.implementation == "cudnn"
     assert served.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0.implementation == "cudnn"
     assert model.PaliGemma.llm.layers.attn.implementation == "xla"
+    with pytest.raises(ValueError, match="'pallas_layers' reads the serving layout's fused weights"):
+        RollingPolicy(model, RollingConfig(model.config.action_horizon, 1), "stacked", "pallas_layers")
 
 
 def test_bias_apart_rounds_the_product_then_adds_the_bias_behind_a_barrier():
