@@ -1,29 +1,32 @@
-"""The matrix products of a cached call's layers with their norms and residuals fused in, as
-Pallas kernels: the action expert's rolling and Euler steps, M = B * T rows (10 at pi0.5's
+"""The matrix products of a cached call's layers with their norms, RoPE and residuals fused in,
+as Pallas kernels: the action expert's rolling and Euler steps, M = B * T rows (10 at pi0.5's
 batch 1), where every product reads a whole weight matrix to make a few rows.
 
 XLA runs each such product as a split-K GEMM whose float32 partials a separate fusion reduces,
-and the norms, the GeGLU and the gated residuals as fusions of their own: 11 kernels a layer
-with the Pallas decode attention (benchmarks/RESULTS.md, "Kernel launches per call"). Here a
-layer is 6, against the stacked weights in place ([L, ...] and the layer's index, as
-`decode_attention` reads the cache):
+and the norms, RoPE, the GeGLU and the gated residuals as fusions of their own: 11 kernels a
+layer with the Pallas decode attention (benchmarks/RESULTS.md, "Kernel launches per call").
+With these a layer is 6 (`gemma.Layers.cached_layer`), each reading the stacked weights in
+place ([L, ...] and the layer's index, as `decode_attention` reads the cache):
 
-- `norm_matmul`: adaRMS (or RMS) norm of x, then x @ W (the q/k/v projection), or GeGLU of
-  the two halves of x @ [W_gate | W_up] (the MLP's first product);
+- `norm_matmul`: adaRMS (or RMS) norm of x, then x @ W; with `Rope`, the q/k/v projection with
+  RoPE applied to q and k and q scaled by H^-0.5; with geglu, GeGLU of the two halves of
+  x @ [W_gate | W_up] (the MLP's first product);
 - `matmul_residual`: x + gate * (h @ W) (the attention output projection, the MLP's second
   product).
 
-Each program makes a [16, block_n] tile of the output over the whole inner dimension in
-block_k steps, so no partials leave the chip; the norm is recomputed by every program from x
-(M rows, read from L2). Rows past M are masked, never read or written.
+Each program makes a [16, block_n] tile of the output (two, for the GeGLU's halves and RoPE's
+column pairs) over the whole inner dimension in block_k steps, so no partials leave the chip;
+the norm is recomputed by every program from x (M rows, read from L2). Rows past M are
+masked, never read or written.
 
-Weights may be stored in another dtype than the activations: each tile is cast to x's dtype
-on chip, as the einsum path casts its slice. Modulations are one stack per norm [L, M, 3D] (scale, shift, gate), `Modulation`'s
-pre_attention / pre_ffw with the leading axes flattened to rows; a plain RMSNorm is the stack
-(its scale, 0, 1). Numerics: the norm in float32 as `gemma.rms_normalize`, its output rounded
-to the weights' dtype, products accumulated in float32, the GeGLU and the residual formed in
-float32 and rounded once (XLA rounds each product's output first), so results agree with the
-einsum path to the activation dtype's rounding, not bit for bit.
+Weights may be stored in another dtype than the activations: each tile is cast to x's dtype on
+chip, as the einsum path casts its slice. Modulations are one stack per norm [L, M, 3D]
+(scale, shift, gate), `Modulation`'s pre_attention / pre_ffw with the leading axes flattened
+to rows; a plain RMSNorm is the stack (its scale, 0, 1). Numerics: the norm in float32 as
+`gemma.rms_normalize`, its output rounded to x's dtype, products accumulated in float32, RoPE,
+the GeGLU and the residual formed in float32 and rounded once (XLA rounds each product's
+output first), so results agree with the einsum path to the activation dtype's rounding, not
+bit for bit.
 """
 
 from __future__ import annotations
