@@ -14,7 +14,9 @@ from ravel_jax.models import gemma
 from ravel_jax.models.decode_attention import decode_attention, decode_attention_qkv
 from ravel_jax.models.decode_gemms import Rope, matmul_residual, norm_matmul
 from ravel_jax.models.gemma import apply_rope, rms_normalize
+from ravel_jax.observation import Observation
 from ravel_jax.models.serving import set_attention, to_serving_layout
+from ravel_jax.rolling import RollingConfig, build_modulation_table, init_rolling_state, rolling_update
 
 LAYERS, WIDTH, INNER = 3, 64, 128
 
@@ -132,15 +134,17 @@ def models(random_model):
     return model, fused
 
 
-def cached_outputs(model, time_per_token: bool):
-    config = model.config
+def observation(config, batch=2):
     obs_keys = jax.random.split(jax.random.key(4), 3)
-    from ravel_jax.observation import Observation
-
-    obs = Observation.zeros(config, 2)
+    obs = Observation.zeros(config, batch)
     images = {k: jax.random.uniform(key, v.shape, minval=-1, maxval=1) for key, (k, v) in zip(obs_keys, obs.images.items())}
     tokens = jax.random.randint(jax.random.key(9), obs.tokenized_prompt.shape, 0, config.vocab_size)
-    obs = Observation(images, obs.image_masks, obs.state, tokens, obs.tokenized_prompt_mask)
+    return Observation(images, obs.image_masks, obs.state, tokens, obs.tokenized_prompt_mask)
+
+
+def cached_outputs(model, time_per_token: bool):
+    config = model.config
+    obs = observation(config)
     x = jax.random.normal(jax.random.key(1), (2, config.action_horizon, config.action_dim))
     t = jnp.linspace(0.1, 1.0, config.action_horizon)[None].repeat(2, 0) if time_per_token else jnp.array([0.3, 0.8])
 
@@ -171,6 +175,33 @@ def test_pallas_layers_compute_the_cached_call_of_the_einsum_path(models, monkey
     assert calls == [False, True]  # the layer body, traced once (XLA unrolls it)
     # velocity values up to ~30 at this weight scale
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_pallas_layers_rolling_updates_from_a_modulation_table_match_xla(random_model):
+    """rolling_step_table's path: modulations gathered per slot time plus per offset rows, the
+    offsets changing, from a cold start; the pallas_layers actions and buffer track XLA's."""
+    config = wide_heads_config().replace(offset_conditioning=True)
+    model = to_serving_layout(random_model(config))
+    fused = set_attention(nnx.merge(*nnx.split(model)), "pallas_layers", interpret=True)
+    rolling = RollingConfig(5, 2)
+    table = build_modulation_table(model, rolling, 0.1, 8)
+    robot_state = jnp.full((1, config.action_dim), 0.1)
+
+    @nnx.jit
+    def steps(model):
+        context = model.prefill(observation(config, batch=1))
+        state, released = init_rolling_state(jax.random.key(0), 1, rolling, config.action_dim), []
+        for p in (0, 3, 1, 4, 2, 0):
+            actions, state = rolling_update(model, rolling, state, context, robot_state, jnp.array([p]), table=table)
+            released.append(actions)
+        return jnp.stack(released), state.x
+
+    (expected, expected_x), (got, got_x) = steps(model), steps(fused)
+    assert float(jnp.max(jnp.abs(expected))) > 0.5
+    # float32 summation order, compounding over six updates (as the table against the dense
+    # step in test_rolling); the pre-ffw norm given the pre-attention rows moves them by 0.03.
+    np.testing.assert_allclose(got, expected, rtol=0, atol=2e-5)
+    np.testing.assert_allclose(got_x, expected_x, rtol=0, atol=2e-5)
 
 
 def test_pallas_layers_need_the_serving_layout_and_heads_of_32(random_model):
