@@ -30,8 +30,10 @@ def main(argv=None) -> None:
         "openpi's arrays, its numerics bit for bit)",
     )
     parser.add_argument(
-        "--attention", choices=["xla", "cudnn"], default="xla",
-        help="rolling: attention kernels (xla: openpi's numerics; cudnn: fused, NVIDIA GPUs only)",
+        "--attention", choices=["xla", "cudnn", "pallas", "pallas_layers"], default="xla",
+        help="rolling: attention kernels (xla: openpi's numerics; cudnn: fused; pallas: the action "
+        "expert's cached attention; pallas_layers: its whole cached layers, with --layout "
+        "serving; all but xla NVIDIA GPUs only)",
     )
     parser.add_argument(
         "--balance", choices=["flops", "measured"], default="measured",

@@ -239,3 +239,16 @@ def test_codec_round_trips_openpi_encoding(openpi_client):
         assert decoded["d"][0] == -3 and decoded["d"][1:] == ["text", 1.5]
     with pytest.raises(Exception, match="complex"):
         packb({"z": np.zeros(2, np.complex64)})
+
+
+def test_serve_cli_offers_every_attention_the_policy_takes(capsys):
+    """ravel-serve's --attention choices are the library's, so none is offered that the policy
+    would refuse and none the policy takes is hidden."""
+    from eval.serve import main
+    from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
+
+    with pytest.raises(SystemExit):
+        main(["--attention", "flash"])
+    message = capsys.readouterr().err
+    offered = message.split("choose from ")[1].split(")")[0].replace("'", "").split(", ")
+    assert tuple(offered) == ATTENTION_IMPLEMENTATIONS

@@ -82,8 +82,8 @@ class MultiHeadDotProductAttention(nnx.Module):
         self.head_dim = config.head_dim
         self.dtype = dtype
         # "xla": openpi's einsum-and-softmax numerics; "cudnn": cuDNN's fused attention kernel
-        # (GPU only; `ravel_jax.models.serving.set_attention`); "pallas" computes as "xla" here
-        # (its kernel is for Gemma's cached calls).
+        # (GPU only; `ravel_jax.models.serving.set_attention`); "pallas" and "pallas_layers"
+        # compute as "xla" here (their kernels are for Gemma's cached calls).
         self.implementation = "xla"
         # The serving layout's fused projections add their biases apart (`linear.dense`).
         self.bias_apart = False
