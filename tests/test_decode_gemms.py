@@ -177,6 +177,27 @@ def test_pallas_layers_compute_the_cached_call_of_the_einsum_path(models, monkey
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
 
 
+def test_pallas_layers_run_pi0s_plain_norms(random_model):
+    """pi0's action expert (RMSNorm, no adaRMS; its state token among the suffix): the plain
+    norms enter the kernels as (scale, 0, 1) modulation rows."""
+    model = to_serving_layout(random_model(wide_heads_config().replace(pi05=False), scale=0.3))
+    fused = set_attention(nnx.merge(*nnx.split(model)), "pallas_layers", interpret=True)
+    config = model.config
+    obs = observation(config)
+    x = jax.random.normal(jax.random.key(1), (2, config.action_horizon, config.action_dim))
+    t = jnp.linspace(0.1, 1.0, config.action_horizon)[None].repeat(2, 0)
+    robot_state = jnp.full((2, config.action_dim), 0.1)
+
+    @nnx.jit
+    def run(model):
+        return model.velocity(model.prefill(obs), robot_state, x, t)
+
+    expected, got = np.asarray(run(model)), np.asarray(run(fused))
+    assert np.abs(expected).max() > 1
+    # velocity values up to ~10 at this weight scale
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
 def test_pallas_layers_rolling_updates_from_a_modulation_table_match_xla(random_model):
     """rolling_step_table's path: modulations gathered per slot time plus per offset rows, the
     offsets changing, from a cold start; the pallas_layers actions and buffer track XLA's."""
