@@ -142,7 +142,9 @@ def observation(config, batch=2):
     return Observation(images, obs.image_masks, obs.state, tokens, obs.tokenized_prompt_mask)
 
 
-def cached_outputs(model, time_per_token: bool):
+def cached_outputs(model, time_per_token: bool, robot_state=None):
+    """The velocity of a cached call against the prefill of `observation`; robot_state [2, A]
+    is pi0's state token (pi0.5 takes none)."""
     config = model.config
     obs = observation(config)
     x = jax.random.normal(jax.random.key(1), (2, config.action_horizon, config.action_dim))
@@ -151,7 +153,7 @@ def cached_outputs(model, time_per_token: bool):
     @nnx.jit
     def run(model):
         context = model.prefill(obs)
-        return model.velocity(context, None, x, t)
+        return model.velocity(context, robot_state, x, t)
 
     return np.asarray(run(model))
 
@@ -182,17 +184,8 @@ def test_pallas_layers_run_pi0s_plain_norms(random_model):
     norms enter the kernels as (scale, 0, 1) modulation rows."""
     model = to_serving_layout(random_model(wide_heads_config().replace(pi05=False), scale=0.3))
     fused = set_attention(nnx.merge(*nnx.split(model)), "pallas_layers", interpret=True)
-    config = model.config
-    obs = observation(config)
-    x = jax.random.normal(jax.random.key(1), (2, config.action_horizon, config.action_dim))
-    t = jnp.linspace(0.1, 1.0, config.action_horizon)[None].repeat(2, 0)
-    robot_state = jnp.full((2, config.action_dim), 0.1)
-
-    @nnx.jit
-    def run(model):
-        return model.velocity(model.prefill(obs), robot_state, x, t)
-
-    expected, got = np.asarray(run(model)), np.asarray(run(fused))
+    robot_state = jnp.full((2, model.config.action_dim), 0.1)
+    expected, got = (cached_outputs(m, True, robot_state) for m in (model, fused))
     assert np.abs(expected).max() > 1
     # velocity values up to ~10 at this weight scale
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)

@@ -44,8 +44,10 @@ Array = jax.Array
 ROWS = 16  # output rows per program; Triton's smallest dot tile
 BLOCK_N = 32  # output columns per program (the default)
 BLOCK_K = 256  # inner-dimension elements per step (the default)
-RMS_EPS = 1e-6  # gemma.RMS_EPS
-ROPE_MAX_WAVELENGTH = 10_000  # gemma.ROPE_MAX_WAVELENGTH
+# openpi's RMSNorm epsilon and RoPE base, which `gemma` takes from here (this module cannot import
+# gemma, which imports it).
+RMS_EPS = 1e-6
+ROPE_MAX_WAVELENGTH = 10_000
 
 
 def _block(size: int, limit: int, what: str) -> int:

@@ -29,13 +29,11 @@ from flax import nnx
 
 from ravel_jax.config import GemmaConfig
 from ravel_jax.models.decode_attention import MASK_VALUE, decode_attention, decode_attention_qkv
-from ravel_jax.models.decode_gemms import Rope, matmul_residual, norm_matmul
+from ravel_jax.models.decode_gemms import RMS_EPS, ROPE_MAX_WAVELENGTH, Rope, matmul_residual, norm_matmul
 from ravel_jax.models.linear import Dense, lecun_normal, zeros
 from ravel_jax.models.scan import scan_layer_range, scan_layers
 
 Array = jax.Array
-RMS_EPS = 1e-6
-ROPE_MAX_WAVELENGTH = 10_000
 
 
 class KVCache(NamedTuple):
@@ -396,7 +394,6 @@ class Layers(nnx.Module):
             y, gate = self._part("pre_ffw_norm", i)(x, None if mod is None else mod[1])
             out.append(gated_residual(x, self._part("mlp", i)(y), gate))
         return out, kv
-
 
     def cached_layer(self, index, xs, positions, mask, modulation_rows, cache: LayerCache):
         """Layer `index` of a cached call with one expert present, as six Pallas kernels: the
