@@ -377,8 +377,6 @@ class RollingPolicy:
         one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout)`."""
         if layout not in ("serving", "stacked"):
             raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
-        if attention == "pallas_layers" and layout != "serving":
-            raise ValueError("attention 'pallas_layers' reads the serving layout's fused weights: pass layout='serving'")
         prefill_gemms = default_prefill_gemms(layout) if prefill_gemms is None else prefill_gemms
         if prefill_gemms not in PREFILL_GEMMS:
             raise ValueError(f"prefill_gemms must be one of {PREFILL_GEMMS}, got {prefill_gemms!r}")
@@ -387,6 +385,9 @@ class RollingPolicy:
             set_bias_apart(model, prefill_gemms == "cublas")
         if layout == "serving":
             model = to_serving_layout(model)
+        # The model's own layout, not `layout`: a model the caller already converted runs "stacked".
+        if attention == "pallas_layers" and not model.PaliGemma.llm.unroll:
+            raise ValueError("attention 'pallas_layers' reads the serving layout's fused weights: pass layout='serving'")
         model_config = model.config
         if config.horizon != model_config.action_horizon:
             raise ValueError(

@@ -87,6 +87,10 @@ def test_attention_choice_is_checked_and_leaves_the_callers_model(model):
     assert model.PaliGemma.llm.layers.attn.implementation == "xla"
     with pytest.raises(ValueError, match="'pallas_layers' reads the serving layout's fused weights"):
         RollingPolicy(model, RollingConfig(model.config.action_horizon, 1), "stacked", "pallas_layers")
+    # A model already in the serving layout passes as it is (benchmarks/count_kernels.py's way).
+    converted = to_serving_layout(nnx.merge(*nnx.split(model)))
+    policy = RollingPolicy(converted, RollingConfig(model.config.action_horizon, 1), "stacked", "pallas_layers")
+    assert policy.merge(policy.params).PaliGemma.llm.layers.attn.implementation == "pallas_layers"
 
 
 def test_bias_apart_rounds_the_product_then_adds_the_bias_behind_a_barrier():
