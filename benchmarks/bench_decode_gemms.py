@@ -12,7 +12,10 @@ step does:
 
 `xla` is the model's einsum path (the adaRMS norm, the product and the gated residual as jnp
 ops, which XLA compiles to a GEMM and fusions); `pallas_NxK` the kernel with N output columns
-and K inner elements per program step. Checked first: each variant's last layer against xla's
+and K inner elements per program step, `pallas_NxKt` the same on the weights stored transposed
+([L, columns, inner]: each program's tile rows are runs of K contiguous elements, against N
+in the stored layout).  A variant whose kernel fails to compile is reported as failed, and the
+others still run. Checked first: each variant's last layer against xla's
 (bf16; the kernels round once, XLA after each op: the largest difference relative to
 max(|xla|, 1)). Timed: the host clock around each call with
 `block_until_ready`, after warm-up; the table gives the median over the 18 layers' call, the
@@ -82,15 +85,26 @@ def xla_product(product: str, x, modulation, w, h, layer: int):
     return jax.nn.gelu(g, approximate=True) * u
 
 
-def pallas_product(product: str, x, modulation, w, h, layer: int, *, block_n, block_k, interpret):
+def pallas_product(product: str, x, modulation, w, h, layer: int, *, block_n, block_k, transposed, interpret):
+    """The kernel's product; with `transposed`, w comes [L, columns, inner]."""
     _, _, geglu, normed = PRODUCTS[product]
-    blocks = dict(block_n=block_n, block_k=block_k, interpret=interpret)
+    blocks = dict(block_n=block_n, block_k=block_k, transposed=transposed, interpret=interpret)
     if product == "qkv":
         rope = Rope(jnp.asarray(POSITIONS), HEAD_DIM, HEADS, 1)
         return norm_matmul(x, modulation, w, layer, rope=rope, **blocks)
     if normed:
         return norm_matmul(x, modulation, w, layer, geglu=geglu, **blocks)
     return matmul_residual(h, w, x, modulation, layer, **blocks)
+
+
+def parse_block(text: str) -> tuple[int, int, bool]:
+    """'32x256' -> (32, 256, False); '32x256t' -> (32, 256, True)."""
+    transposed = text.endswith("t")
+    try:
+        n, k = (int(v) for v in text.removesuffix("t").split("x"))
+    except ValueError:
+        raise SystemExit(f"--blocks: {text!r} is not NxK or NxKt (e.g. 32x256, 32x256t)") from None
+    return n, k, transposed
 
 
 def every_layer(layer_fn, layers: int):
@@ -102,8 +116,9 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--products", default=",".join(PRODUCTS))
-    parser.add_argument("--blocks", default="16x256,32x256,64x256,32x128,32x512",
-                        help="comma-separated NxK: output columns x inner elements per program step")
+    parser.add_argument("--blocks", default="16x256,32x256,64x256,32x128,32x512,32x256t",
+                        help="comma-separated NxK: output columns x inner elements per program step; "
+                        "a trailing t: on the weights stored transposed")
     parser.add_argument("--layers", type=int, default=LAYERS)
     parser.add_argument("--interpret", action="store_true",
                         help="run the kernels in Pallas's interpreter (a check on the CPU, not a timing)")
@@ -112,26 +127,35 @@ def main(argv=None) -> None:
     products = args.products.split(",")
     if unknown := sorted(set(products) - set(PRODUCTS)):
         raise SystemExit(f"--products: unknown {unknown}; known: {', '.join(PRODUCTS)}")
-    blocks = [tuple(int(v) for v in b.split("x")) for b in args.blocks.split(",")]
+    blocks = [parse_block(b) for b in args.blocks.split(",")]
 
     rows = []
     for product in products:
         data = inputs(product, args.layers)
-        weight_bytes = data[2][0].size * data[2].dtype.itemsize
-        variants = {"xla": functools.partial(xla_product, product)}
-        for n, k in blocks:
-            variants[f"pallas_{n}x{k}"] = functools.partial(
-                pallas_product, product, block_n=n, block_k=k, interpret=args.interpret
+        x, modulation, w, h = data
+        weight_bytes = w[0].size * w.dtype.itemsize
+        variants = {"xla": (functools.partial(xla_product, product), data)}
+        for n, k, transposed in blocks:
+            layer_fn = functools.partial(
+                pallas_product, product, block_n=n, block_k=k, transposed=transposed, interpret=args.interpret
             )
+            operands = (x, modulation, jnp.swapaxes(w, 1, 2), h) if transposed else data
+            variants[f"pallas_{n}x{k}{'t' if transposed else ''}"] = (layer_fn, operands)
         last = args.layers - 1
-        expected = np.asarray(variants["xla"](*data, last), np.float32)
+        expected = np.asarray(xla_product(product, *data, last), np.float32)
         base = None
-        for name, layer_fn in variants.items():
-            got = np.asarray(layer_fn(*data, last), np.float32)
+        for name, (layer_fn, operands) in variants.items():
+            try:
+                got = np.asarray(layer_fn(*operands, last), np.float32)
+            except Exception as e:  # a kernel Triton cannot lower: report it, time the rest
+                message = f"{type(e).__name__}: {str(e).splitlines()[0][:120]}"
+                print(f"{product} {name}: failed, {message}", flush=True)
+                rows.append([product, name, "failed", "", "", "", "", message])
+                continue
             error = (np.abs(got - expected) / np.maximum(np.abs(expected), 1)).max()
             if error > TOLERANCE:
                 raise SystemExit(f"{product} {name}: the last layer is {error:.3g} from xla's (tolerance {TOLERANCE})")
-            times = timed(every_layer(layer_fn, args.layers), data, args.repeats)
+            times = timed(every_layer(layer_fn, args.layers), operands, args.repeats)
             median, p95 = statistics.median(times), float(np.percentile(times, 95))
             base = median if base is None else base
             per_layer = median / args.layers

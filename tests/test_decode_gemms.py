@@ -21,6 +21,11 @@ from ravel_jax.rolling import RollingConfig, build_modulation_table, init_rollin
 LAYERS, WIDTH, INNER = 3, 64, 128
 
 
+def stored(w, transposed):
+    """w [L, K, N] as the kernels take it: as it is, or transposed to [L, N, K]."""
+    return jnp.swapaxes(w, 1, 2) if transposed else w
+
+
 def operands(rows, columns, seed=0, dtype=jnp.float32):
     keys = jax.random.split(jax.random.key(seed), 4)
     x = jax.random.normal(keys[0], (rows, WIDTH)).astype(dtype)
@@ -45,30 +50,33 @@ def test_norm_matmul_is_the_normed_product_of_its_layer(rows, layer):
     np.testing.assert_allclose(out, normed(x, modulation[layer]) @ w[layer], rtol=0, atol=1e-5)
 
 
-def test_norm_matmul_geglu_gates_the_up_half_with_the_gate_half():
+@pytest.mark.parametrize("transposed", [False, True])
+def test_norm_matmul_geglu_gates_the_up_half_with_the_gate_half(transposed):
     x, modulation, w, _ = operands(10, 2 * INNER)
-    out = norm_matmul(x, modulation, w, 1, geglu=True, interpret=True)
+    out = norm_matmul(x, modulation, stored(w, transposed), 1, geglu=True, transposed=transposed, interpret=True)
     y = normed(x, modulation[1])
     gate, up = y @ w[1, :, :INNER], y @ w[1, :, INNER:]
     assert out.shape == (10, INNER)
     np.testing.assert_allclose(out, jax.nn.gelu(gate, approximate=True) * up, rtol=0, atol=1e-5)
 
 
-@pytest.mark.parametrize("rows", [10, 20])
-def test_matmul_residual_adds_the_gated_product(rows):
+@pytest.mark.parametrize("rows, transposed", [(10, False), (20, False), (10, True)])
+def test_matmul_residual_adds_the_gated_product(rows, transposed):
     x, modulation, _, key = operands(rows, WIDTH)
     h = jax.random.normal(key, (rows, INNER))
     w = jax.random.normal(jax.random.key(5), (LAYERS, INNER, WIDTH)) / 8
-    out = matmul_residual(h, w, x, modulation, 2, interpret=True)
+    out = matmul_residual(h, stored(w, transposed), x, modulation, 2, transposed=transposed, interpret=True)
     expected = x + modulation[2, :, 2 * WIDTH :] * (h @ w[2])
     np.testing.assert_allclose(out, expected, rtol=0, atol=1e-5)
 
 
-def test_norm_matmul_rope_rotates_q_and_k_scales_q_and_passes_v():
+@pytest.mark.parametrize("transposed", [False, True])
+def test_norm_matmul_rope_rotates_q_and_k_scales_q_and_passes_v(transposed):
     heads, kv_heads, head_dim = 4, 1, 32
     x, modulation, w, _ = operands(10, (heads + 2 * kv_heads) * head_dim)
     positions = jnp.arange(10) + 900  # a suffix after a long prefix: large angles
-    out = norm_matmul(x, modulation, w, 2, rope=Rope(positions, head_dim, heads, kv_heads), interpret=True)
+    rope = Rope(positions, head_dim, heads, kv_heads)
+    out = norm_matmul(x, modulation, stored(w, transposed), 2, rope=rope, transposed=transposed, interpret=True)
     y = (normed(x, modulation[2]) @ w[2]).reshape(1, 10, heads + 2 * kv_heads, head_dim)
     q = apply_rope(y[:, :, :heads], positions[None]) * head_dim**-0.5
     k = apply_rope(y[:, :, heads : heads + kv_heads], positions[None])
@@ -110,6 +118,8 @@ def test_shapes_that_disagree_are_named():
         norm_matmul(x, modulation[:, :4], w, 0, interpret=True)
     with pytest.raises(ValueError, match=r"weights must be \[L, 64, N\]"):
         norm_matmul(x, modulation, w[:, :32], 0, interpret=True)
+    with pytest.raises(ValueError, match=r"weights must be \[L, N, 64\] \(transposed\), found \(3, 64, 160\)"):
+        norm_matmul(x, modulation, w, 0, transposed=True, interpret=True)
     with pytest.raises(ValueError, match="no power-of-two block of at least 16 that divides it"):
         norm_matmul(x, modulation, w[:, :, :40], 0, interpret=True)
     with pytest.raises(ValueError, match=r"matmul_residual: h \[M, F\], w \[L, F, D\], x \[M, D\] disagree"):

@@ -85,10 +85,21 @@ class Rope(NamedTuple):
     k_heads: int
 
 
-def _norm_matmul_kernel(layer_ref, x_ref, mod_ref, w_ref, *refs, block_n, block_k, epilogue, rope):
+def _weight_product(a: Array, w_ref, layer, inner, columns, transposed: bool) -> Array:
+    """a [16, block_k] @ the layer's weight tile at rows `inner` and columns `columns`, of
+    w_ref [L, K, N], or of its transpose [L, N, K] (each tile row then a contiguous run of K)."""
+    if transposed:
+        return plgpu.dot(a, w_ref[layer, columns, inner].astype(a.dtype), trans_b=True)
+    return plgpu.dot(a, w_ref[layer, inner, columns].astype(a.dtype))
+
+
+def _norm_matmul_kernel(
+    layer_ref, x_ref, mod_ref, w_ref, *refs, block_n, block_k, epilogue, rope, transposed
+):
     """One program: rows [16 i, 16 i + 16) by output column block j.
 
-    layer_ref [1] int32; x_ref [M, D]; mod_ref [L, M, 3D]; w_ref [L, D, C]; with RoPE a
+    layer_ref [1] int32; x_ref [M, D]; mod_ref [L, M, 3D]; w_ref [L, D, C] (transposed:
+    [L, C, D]); with RoPE a
     positions_ref [M] int32; out_ref [M, N]. Columns made per program, by `epilogue`:
       "plain": [block_n j, block_n j + block_n) of C = N;
       "geglu": block j of the gate half and of the up half of C = 2N, out = gelu(gate) * up;
@@ -121,7 +132,7 @@ def _norm_matmul_kernel(layer_ref, x_ref, mod_ref, w_ref, *refs, block_n, block_
         y = (_tile(x_ref, row0, m, start, block_k) * inverse_rms * (1 + scale) + shift).astype(x_ref.dtype)
         inner = pl.ds(start, block_k)
         return tuple(
-            a + plgpu.dot(y, w_ref[layer, inner, pl.ds(first, block_n)].astype(x_ref.dtype))
+            a + _weight_product(y, w_ref, layer, inner, pl.ds(first, block_n), transposed)
             for a, first in zip(acc, starts)
         )
 
@@ -148,10 +159,11 @@ def _norm_matmul_kernel(layer_ref, x_ref, mod_ref, w_ref, *refs, block_n, block_
         pl.when(head >= rope.q_heads + rope.k_heads)(lambda: store(*acc))
 
 
-def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, out_ref, *, block_n, block_k):
+def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, out_ref, *, block_n, block_k, transposed):
     """One program: rows [16 i, 16 i + 16) by columns [block_n j, block_n j + block_n).
 
-    layer_ref [1] int32; h_ref [M, F]; w_ref [L, F, D]; x_ref [M, D]; mod_ref [L, M, 3D] (the
+    layer_ref [1] int32; h_ref [M, F]; w_ref [L, F, D] (transposed: [L, D, F]); x_ref [M, D];
+    mod_ref [L, M, 3D] (the
     gate is its last D columns); out_ref [M, D].
     """
     row0, j = pl.program_id(0) * ROWS, pl.program_id(1)
@@ -162,8 +174,7 @@ def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, out_ref, *,
     def step(s, acc):
         start = s * block_k
         h = _tile(h_ref, row0, m, start, block_k).astype(x_ref.dtype)
-        w = w_ref[layer, pl.ds(start, block_k), pl.ds(j * block_n, block_n)].astype(x_ref.dtype)
-        return acc + plgpu.dot(h, w)
+        return acc + _weight_product(h, w_ref, layer, pl.ds(start, block_k), pl.ds(j * block_n, block_n), transposed)
 
     acc = jax.lax.fori_loop(0, inner // block_k, step, jnp.zeros((ROWS, block_n), jnp.float32))
     columns = j * block_n
@@ -171,14 +182,17 @@ def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, out_ref, *,
     _store_tile(out_ref, row0, m, columns, _tile(x_ref, row0, m, columns, block_n) + gate * acc)
 
 
-def _check(name: str, x: Array, modulation: Array, w: Array, inner: int, width: int) -> None:
+def _check(name: str, x: Array, modulation: Array, w: Array, inner: int, width: int, transposed: bool) -> int:
+    """Checks the operands' shapes; returns w's column count N."""
     if x.ndim != 2:
         raise ValueError(f"{name}: x must be [M, D], found {x.shape}")
-    if w.ndim != 3 or w.shape[1] != inner:
-        raise ValueError(f"{name}: weights must be [L, {inner}, N], found {w.shape}")
+    if w.ndim != 3 or w.shape[2 if transposed else 1] != inner:
+        form = f"[L, N, {inner}] (transposed)" if transposed else f"[L, {inner}, N]"
+        raise ValueError(f"{name}: weights must be {form}, found {w.shape}")
     expected = (w.shape[0], x.shape[0], 3 * width)
     if modulation.shape != expected:
         raise ValueError(f"{name}: modulation must be [L, M, 3D] = {expected}, found {modulation.shape}")
+    return w.shape[1 if transposed else 2]
 
 
 def _row_blocks(rows: int) -> int:
@@ -191,7 +205,8 @@ def _layer(layer) -> Array:
 
 def norm_matmul(
     x: Array, modulation: Array, w: Array, layer: Array | int, *, geglu: bool = False,
-    rope: Rope | None = None, block_n: int = BLOCK_N, block_k: int = BLOCK_K, interpret: bool = False,
+    rope: Rope | None = None, transposed: bool = False, block_n: int = BLOCK_N, block_k: int = BLOCK_K,
+    interpret: bool = False,
 ) -> Array:
     """norm(x) @ w[layer]; or GeGLU, gelu_tanh(norm(x) @ W_gate) * (norm(x) @ W_up); or the
     q/k/v projection with RoPE applied to q and k and q scaled by H^-0.5.
@@ -204,6 +219,8 @@ def norm_matmul(
         with rope, N = heads x H (the serving layout's `qkv_proj`: q heads, k heads, v heads).
       layer: the layer of `w` and `modulation`, an int or an int32 scalar (traced in a scan).
       geglu, rope: the epilogue (at most one).
+      transposed: w is stored [L, N, D] (or [L, 2N, D]), each output column's weights one
+        contiguous run.
       block_n, block_k: the largest powers of two at most these that divide N (with rope, H / 2)
         and D.
       interpret: run in Pallas's interpreter (any backend, slow), for checking on the CPU.
@@ -212,12 +229,12 @@ def norm_matmul(
       [M, N] in x's dtype.
     """
     rows, width = x.shape[-2:]
-    _check("norm_matmul", x, modulation, w, width, width)
+    columns = _check("norm_matmul", x, modulation, w, width, width, transposed)
     if geglu and rope is not None:
         raise ValueError("norm_matmul: GeGLU or RoPE, not both")
-    columns = w.shape[2] // 2 if geglu else w.shape[2]
-    if geglu and w.shape[2] % 2:
+    if geglu and columns % 2:
         raise ValueError(f"norm_matmul: GeGLU weights need an even column count, found {w.shape}")
+    columns = columns // 2 if geglu else columns
     operands = [_layer(layer), x, modulation, w]
     if rope is not None:
         if columns % rope.head_dim or rope.head_dim % 2:
@@ -234,7 +251,10 @@ def norm_matmul(
     block_k = _block(width, block_k, "norm_matmul: width")
     epilogue = "geglu" if geglu else "plain" if rope is None else "rope"
     return pl.pallas_call(
-        functools.partial(_norm_matmul_kernel, block_n=block_n, block_k=block_k, epilogue=epilogue, rope=rope),
+        functools.partial(
+            _norm_matmul_kernel, block_n=block_n, block_k=block_k, epilogue=epilogue, rope=rope,
+            transposed=transposed,
+        ),
         out_shape=jax.ShapeDtypeStruct((rows, columns), x.dtype),
         grid=(_row_blocks(rows), blocks),
         compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=3),
@@ -244,28 +264,31 @@ def norm_matmul(
 
 
 def matmul_residual(
-    h: Array, w: Array, x: Array, modulation: Array, layer: Array | int, *,
+    h: Array, w: Array, x: Array, modulation: Array, layer: Array | int, *, transposed: bool = False,
     block_n: int = BLOCK_N, block_k: int = BLOCK_K, interpret: bool = False,
 ) -> Array:
     """x + gate * (h @ w[layer]), the gate the last third of modulation[layer]'s rows.
 
     Args:
-      h: [M, F]; w: [L, F, D]; x: [M, D] (the residual stream); modulation [L, M, 3D].
-      layer, block_n, block_k, interpret: as `norm_matmul` (block_k divides F, block_n D).
+      h: [M, F]; w: [L, F, D] (transposed: [L, D, F]); x: [M, D] (the residual stream);
+      modulation [L, M, 3D].
+      layer, transposed, block_n, block_k, interpret: as `norm_matmul` (block_k divides F,
+        block_n D).
 
     Returns:
       [M, D] in x's dtype.
     """
     rows, width = x.shape
-    _check("matmul_residual", x, modulation, w, h.shape[-1], width)
-    if h.shape[0] != rows or w.shape[2] != width:
+    columns = _check("matmul_residual", x, modulation, w, h.shape[-1], width, transposed)
+    if h.shape[0] != rows or columns != width:
         raise ValueError(
             f"matmul_residual: h [M, F], w [L, F, D], x [M, D] disagree: {h.shape}, {w.shape}, {x.shape}"
+            + (" (w transposed)" if transposed else "")
         )
     block_n = _block(width, block_n, "matmul_residual: width")
     block_k = _block(h.shape[1], block_k, "matmul_residual: inner dimension")
     return pl.pallas_call(
-        functools.partial(_matmul_residual_kernel, block_n=block_n, block_k=block_k),
+        functools.partial(_matmul_residual_kernel, block_n=block_n, block_k=block_k, transposed=transposed),
         out_shape=jax.ShapeDtypeStruct((rows, width), x.dtype),
         grid=(_row_blocks(rows), width // block_n),
         compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=3),
