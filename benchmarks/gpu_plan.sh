@@ -10,18 +10,19 @@
 # Pallas decode attention, alone and in the step against xla attention, and the pallas step's
 # profile (the step rows only: about 350 s). Part H: the step with the Pallas layers against
 # xla and pallas attention, the layers' products alone over block sizes, and the Pallas layers'
-# profile (about 540 s).
+# profile (about 540 s). Part I, after H: the goal rows under pallas_layers, with xla's as the
+# baseline (about 550 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -102,6 +103,16 @@ case $part in
         step profile_pallas_layers 80 profile_rolling.py --layout serving --attention pallas_layers \
             --steps 10 --top 20 --results "$out/profile_pallas_layers.md"
         ;;
+    I)  # after H, where pallas_layers won the step: the goal rows under pallas_layers, then the
+        # rows that hold Euler or rolling steps under xla attention as their baseline (the
+        # prefill's executable is the same under both, so the second step finds it in the cache)
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step rolling_pallas_layers 300 bench_rolling.py --layout serving --attention pallas_layers \
+            --rows "$rows" --repeats 200 --prefill-repeats 20 --results "$out/rolling_pallas_layers.md"
+        step rolling_xla 250 bench_rolling.py --layout serving \
+            --rows rolling_step,sync_full_10,first_action_rolling,first_action_full,sync_rolling_10,rolling_step_table \
+            --repeats 200 --prefill-repeats 20 --results "$out/rolling_xla.md"
+        ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
@@ -112,7 +123,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, E, F, G or H, got $part" >&2
+        echo "part must be A, B, C, E, F, G, H or I, got $part" >&2
         exit 2
         ;;
 esac
