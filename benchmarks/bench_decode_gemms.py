@@ -12,10 +12,10 @@ step does:
 
 `xla` is the model's einsum path (the adaRMS norm, the product and the gated residual as jnp
 ops, which XLA compiles to a GEMM and fusions); `pallas_NxK` the kernel with N output columns
-and K inner elements per program step, `pallas_NxKt` the same on the weights stored transposed
-([L, columns, inner]: each program's tile rows are runs of K contiguous elements, against N
-in the stored layout).  A variant whose kernel fails to compile is reported as failed, and the
-others still run. Checked first: each variant's last layer against xla's
+and K inner elements per program step (`sS`, `wW` suffixes: S pipeline stages, W warps),
+`pallas_NxKt` the same on the weights stored transposed ([L, columns, inner]: each program's
+tile rows are runs of K contiguous elements, against N in the stored layout). A variant
+whose kernel fails to compile is reported as failed, and the others still run. Checked first: each variant's last layer against xla's
 (bf16; the kernels round once, XLA after each op: the largest difference relative to
 max(|xla|, 1)). Timed: the host clock around each call with
 `block_until_ready`, after warm-up; the table gives the median over the 18 layers' call, the
@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import re
 import statistics
 
 import jax
@@ -37,7 +38,7 @@ import numpy as np
 from bench_decode_attention import timed
 from report import markdown_table, provenance, publish
 
-from ravel_jax.models.decode_gemms import Rope, matmul_residual, norm_matmul
+from ravel_jax.models.decode_gemms import Rope, Tiling, matmul_residual, norm_matmul
 from ravel_jax.models.gemma import apply_rope, rms_normalize
 
 LAYERS, ROWS, WIDTH, HEADS, HEAD_DIM, MLP = 18, 10, 1024, 8, 256, 4096
@@ -85,10 +86,10 @@ def xla_product(product: str, x, modulation, w, h, layer: int):
     return jax.nn.gelu(g, approximate=True) * u
 
 
-def pallas_product(product: str, x, modulation, w, h, layer: int, *, block_n, block_k, transposed, interpret):
+def pallas_product(product: str, x, modulation, w, h, layer: int, *, tiling, transposed, interpret):
     """The kernel's product; with `transposed`, w comes [L, columns, inner]."""
     _, _, geglu, normed = PRODUCTS[product]
-    blocks = dict(block_n=block_n, block_k=block_k, transposed=transposed, interpret=interpret)
+    blocks = dict(tiling=tiling, transposed=transposed, interpret=interpret)
     if product == "qkv":
         rope = Rope(jnp.asarray(POSITIONS), HEAD_DIM, HEADS, 1)
         return norm_matmul(x, modulation, w, layer, rope=rope, **blocks)
@@ -97,14 +98,15 @@ def pallas_product(product: str, x, modulation, w, h, layer: int, *, block_n, bl
     return matmul_residual(h, w, x, modulation, layer, **blocks)
 
 
-def parse_block(text: str) -> tuple[int, int, bool]:
-    """'32x256' -> (32, 256, False); '32x256t' -> (32, 256, True)."""
-    transposed = text.endswith("t")
-    try:
-        n, k = (int(v) for v in text.removesuffix("t").split("x"))
-    except ValueError:
-        raise SystemExit(f"--blocks: {text!r} is not NxK or NxKt (e.g. 32x256, 32x256t)") from None
-    return n, k, transposed
+def parse_block(text: str) -> tuple[Tiling, bool]:
+    """'NxK[t][sS][wW]' -> (Tiling(N, K, W or 4, S or 3), transposed): '32x256' ->
+    (Tiling(32, 256), False); '16x512ts4' -> (Tiling(16, 512, num_stages=4), True)."""
+    match = re.fullmatch(r"(\d+)x(\d+)(t?)(?:s(\d+))?(?:w(\d+))?", text)
+    if match is None:
+        raise SystemExit(f"--blocks: {text!r} is not NxK[t][sS][wW] (e.g. 32x256, 32x256t, 16x512s4w2)")
+    n, k, transposed, stages, warps = match.groups()
+    tiling = Tiling(int(n), int(k), int(warps or Tiling().num_warps), int(stages or Tiling().num_stages))
+    return tiling, transposed == "t"
 
 
 def every_layer(layer_fn, layers: int):
@@ -116,9 +118,10 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--products", default=",".join(PRODUCTS))
-    parser.add_argument("--blocks", default="16x256,32x256,64x256,32x128,32x512,32x256t",
-                        help="comma-separated NxK: output columns x inner elements per program step; "
-                        "a trailing t: on the weights stored transposed")
+    parser.add_argument("--blocks", default="16x256,32x256,64x256,32x512,16x512s4,32x256t",
+                        help="comma-separated NxK[t][sS][wW]: output columns x inner elements per "
+                        "program step; t: on the weights stored transposed; S pipeline stages (3), W "
+                        "warps (4)")
     parser.add_argument("--layers", type=int, default=LAYERS)
     parser.add_argument("--interpret", action="store_true",
                         help="run the kernels in Pallas's interpreter (a check on the CPU, not a timing)")
@@ -135,12 +138,12 @@ def main(argv=None) -> None:
         x, modulation, w, h = data
         weight_bytes = w[0].size * w.dtype.itemsize
         variants = {"xla": (functools.partial(xla_product, product), data)}
-        for n, k, transposed in blocks:
+        for text, (tiling, transposed) in zip(args.blocks.split(","), blocks):
             layer_fn = functools.partial(
-                pallas_product, product, block_n=n, block_k=k, transposed=transposed, interpret=args.interpret
+                pallas_product, product, tiling=tiling, transposed=transposed, interpret=args.interpret
             )
             operands = (x, modulation, jnp.swapaxes(w, 1, 2), h) if transposed else data
-            variants[f"pallas_{n}x{k}{'t' if transposed else ''}"] = (layer_fn, operands)
+            variants[f"pallas_{text}"] = (layer_fn, operands)
         last = args.layers - 1
         expected = np.asarray(xla_product(product, *data, last), np.float32)
         base = None

@@ -93,13 +93,14 @@ case $part in
         ;;
     H)  # the Pallas layers (six kernels a layer; 138 launches a step against 228 and 318): the
         # step under xla, pallas and pallas_layers, each in its own process, the four products
-        # alone over block sizes and both weight layouts, then the pallas_layers step's profile
+        # alone over tilings and both weight layouts, then the pallas_layers step's profile
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step variants 300 rolling_variants.py --rows rolling_step,rolling_step_table \
+        step variants 290 rolling_variants.py --rows rolling_step,rolling_step_table \
             --repeats 300 --timeout 95 --variant xla=serving --variant pallas=serving/pallas \
             --variant pallas_layers=serving/pallas_layers --results "$out/variants.md"
-        step decode_gemms 160 bench_decode_gemms.py --repeats 200 \
-            --blocks 16x256,32x256,64x256,32x512,32x256t,64x256t --results "$out/decode_gemms.md"
+        step decode_gemms 170 bench_decode_gemms.py --repeats 200 \
+            --blocks 16x256,32x256,64x256,32x512,16x512s4,16x256t,32x256t,64x256t,32x512ts4 \
+            --results "$out/decode_gemms.md"
         step profile_pallas_layers 80 profile_rolling.py --layout serving --attention pallas_layers \
             --steps 10 --top 20 --results "$out/profile_pallas_layers.md"
         ;;

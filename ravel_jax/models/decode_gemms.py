@@ -42,8 +42,6 @@ from jax.experimental.pallas import triton as plgpu
 Array = jax.Array
 
 ROWS = 16  # output rows per program; Triton's smallest dot tile
-BLOCK_N = 32  # output columns per program (the default)
-BLOCK_K = 256  # inner-dimension elements per step (the default)
 # openpi's RMSNorm epsilon and RoPE base, which `gemma` takes from here (this module cannot import
 # gemma, which imports it).
 RMS_EPS = 1e-6
@@ -72,6 +70,26 @@ def _tile(ref, row0, m: int, start, size: int, *, layer=None) -> Array:
 def _store_tile(ref, row0, m: int, start, value: Array) -> None:
     valid = (row0 + jnp.arange(ROWS) < m)[:, None]
     plgpu.store(ref.at[pl.ds(row0, ROWS), pl.ds(start, value.shape[1])], value.astype(ref.dtype), mask=valid)
+
+
+class Tiling(NamedTuple):
+    """How a product's programs are cut: block_n output columns per program (with RoPE, per
+    half of a column pair), block_k inner elements per pipelined step, and Triton's warps and
+    pipeline stages per program. block_n and block_k shrink to the largest powers of two that
+    divide their dimensions."""
+
+    block_n: int = 32
+    block_k: int = 256
+    num_warps: int = 4
+    num_stages: int = 3
+
+    def compiler_params(self):
+        return plgpu.CompilerParams(num_warps=self.num_warps, num_stages=self.num_stages)
+
+
+# Each product's tiling in `gemma.Layers.cached_layer`, by the names of
+# benchmarks/bench_decode_gemms.py.
+LAYER_TILINGS = {"qkv": Tiling(), "out": Tiling(), "gate_up": Tiling(), "down": Tiling()}
 
 
 class Rope(NamedTuple):
@@ -205,8 +223,7 @@ def _layer(layer) -> Array:
 
 def norm_matmul(
     x: Array, modulation: Array, w: Array, layer: Array | int, *, geglu: bool = False,
-    rope: Rope | None = None, transposed: bool = False, block_n: int = BLOCK_N, block_k: int = BLOCK_K,
-    interpret: bool = False,
+    rope: Rope | None = None, transposed: bool = False, tiling: Tiling = Tiling(), interpret: bool = False,
 ) -> Array:
     """norm(x) @ w[layer]; or GeGLU, gelu_tanh(norm(x) @ W_gate) * (norm(x) @ W_up); or the
     q/k/v projection with RoPE applied to q and k and q scaled by H^-0.5.
@@ -221,8 +238,8 @@ def norm_matmul(
       geglu, rope: the epilogue (at most one).
       transposed: w is stored [L, N, D] (or [L, 2N, D]), each output column's weights one
         contiguous run.
-      block_n, block_k: the largest powers of two at most these that divide N (with rope, H / 2)
-        and D.
+      tiling: the programs' blocks (block_n divides N, with rope H / 2; block_k divides D),
+        warps and pipeline stages.
       interpret: run in Pallas's interpreter (any backend, slow), for checking on the CPU.
 
     Returns:
@@ -241,14 +258,14 @@ def norm_matmul(
             raise ValueError(f"norm_matmul: {columns} columns are not whole heads of {rope.head_dim}")
         if rope.positions.shape != (rows,):
             raise ValueError(f"norm_matmul: RoPE positions must be [M] = [{rows}], found {rope.positions.shape}")
-        block_n = _block(rope.head_dim // 2, block_n, "norm_matmul: half head dim")
+        block_n = _block(rope.head_dim // 2, tiling.block_n, "norm_matmul: half head dim")
         blocks = columns // (2 * block_n)
         operands.append(rope.positions.astype(jnp.int32))
         rope = rope._replace(positions=None)
     else:
-        block_n = _block(columns, block_n, "norm_matmul: output columns")
+        block_n = _block(columns, tiling.block_n, "norm_matmul: output columns")
         blocks = columns // block_n
-    block_k = _block(width, block_k, "norm_matmul: width")
+    block_k = _block(width, tiling.block_k, "norm_matmul: width")
     epilogue = "geglu" if geglu else "plain" if rope is None else "rope"
     return pl.pallas_call(
         functools.partial(
@@ -257,7 +274,7 @@ def norm_matmul(
         ),
         out_shape=jax.ShapeDtypeStruct((rows, columns), x.dtype),
         grid=(_row_blocks(rows), blocks),
-        compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=3),
+        compiler_params=tiling.compiler_params(),
         interpret=interpret,
         name=f"norm_{epilogue}",
     )(*operands)
@@ -265,15 +282,14 @@ def norm_matmul(
 
 def matmul_residual(
     h: Array, w: Array, x: Array, modulation: Array, layer: Array | int, *, transposed: bool = False,
-    block_n: int = BLOCK_N, block_k: int = BLOCK_K, interpret: bool = False,
+    tiling: Tiling = Tiling(), interpret: bool = False,
 ) -> Array:
     """x + gate * (h @ w[layer]), the gate the last third of modulation[layer]'s rows.
 
     Args:
       h: [M, F]; w: [L, F, D] (transposed: [L, D, F]); x: [M, D] (the residual stream);
       modulation [L, M, 3D].
-      layer, transposed, block_n, block_k, interpret: as `norm_matmul` (block_k divides F,
-        block_n D).
+      layer, transposed, tiling, interpret: as `norm_matmul` (block_k divides F, block_n D).
 
     Returns:
       [M, D] in x's dtype.
@@ -285,13 +301,13 @@ def matmul_residual(
             f"matmul_residual: h [M, F], w [L, F, D], x [M, D] disagree: {h.shape}, {w.shape}, {x.shape}"
             + (" (w transposed)" if transposed else "")
         )
-    block_n = _block(width, block_n, "matmul_residual: width")
-    block_k = _block(h.shape[1], block_k, "matmul_residual: inner dimension")
+    block_n = _block(width, tiling.block_n, "matmul_residual: width")
+    block_k = _block(h.shape[1], tiling.block_k, "matmul_residual: inner dimension")
     return pl.pallas_call(
         functools.partial(_matmul_residual_kernel, block_n=block_n, block_k=block_k, transposed=transposed),
         out_shape=jax.ShapeDtypeStruct((rows, width), x.dtype),
         grid=(_row_blocks(rows), width // block_n),
-        compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=3),
+        compiler_params=tiling.compiler_params(),
         interpret=interpret,
         name="matmul_residual",
     )(_layer(layer), h, w, x, modulation)

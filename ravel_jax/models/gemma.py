@@ -29,7 +29,9 @@ from flax import nnx
 
 from ravel_jax.config import GemmaConfig
 from ravel_jax.models.decode_attention import MASK_VALUE, decode_attention, decode_attention_qkv
-from ravel_jax.models.decode_gemms import RMS_EPS, ROPE_MAX_WAVELENGTH, Rope, matmul_residual, norm_matmul
+from ravel_jax.models.decode_gemms import (
+    LAYER_TILINGS, RMS_EPS, ROPE_MAX_WAVELENGTH, Rope, matmul_residual, norm_matmul,
+)
 from ravel_jax.models.linear import Dense, lecun_normal, zeros
 from ravel_jax.models.scan import scan_layer_range, scan_layers
 
@@ -424,19 +426,22 @@ class Layers(nnx.Module):
         x = xs[i]
         b, t, width = x.shape
         rows = x.reshape(b * t, width)
-        interpret = attn.interpret
         attention_rows, ffw_rows = modulation_rows
         heads = qkv_proj.w.shape[-1] // attn.head_dim - 2 * attn.num_kv_heads
         rope = Rope(positions.reshape(b * t), attn.head_dim, heads, attn.num_kv_heads)
-        projected = norm_matmul(rows, attention_rows, qkv_proj.w[...], index, rope=rope, interpret=interpret)
+
+        def kernel(product):  # the product's tiling (decode_gemms.LAYER_TILINGS) and the mode
+            return dict(tiling=LAYER_TILINGS[product], interpret=attn.interpret)
+
+        projected = norm_matmul(rows, attention_rows, qkv_proj.w[...], index, rope=rope, **kernel("qkv"))
         projected = projected.reshape(b, t, -1)
-        encoded = decode_attention_qkv(projected, cache.stack, cache.layer, mask, heads, interpret=interpret)
+        encoded = decode_attention_qkv(projected, cache.stack, cache.layer, mask, heads, interpret=attn.interpret)
         k, v = jnp.split(projected.reshape(b, t, -1, attn.head_dim)[:, :, heads:], 2, axis=2)
         out_w = attn._out(i).w[...]
         out_w = out_w.reshape(out_w.shape[0], -1, out_w.shape[-1])  # [L, N H, D]
-        rows = matmul_residual(encoded.reshape(b * t, -1), out_w, rows, attention_rows, index, interpret=interpret)
-        hidden = norm_matmul(rows, ffw_rows, mlp.gate_up[...], index, geglu=True, interpret=interpret)
-        rows = matmul_residual(hidden, mlp.linear[...], rows, ffw_rows, index, interpret=interpret)
+        rows = matmul_residual(encoded.reshape(b * t, -1), out_w, rows, attention_rows, index, **kernel("out"))
+        hidden = norm_matmul(rows, ffw_rows, mlp.gate_up[...], index, geglu=True, **kernel("gate_up"))
+        rows = matmul_residual(hidden, mlp.linear[...], rows, ffw_rows, index, **kernel("down"))
         out = list(xs)
         out[i] = rows.reshape(b, t, width)
         return out, KVCache.stack(k, v)
