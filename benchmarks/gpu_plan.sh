@@ -91,12 +91,12 @@ case $part in
         step profile_pallas 90 profile_rolling.py --layout serving --attention pallas --steps 10 \
             --top 20 --results "$out/profile_pallas.md"
         ;;
-    H)  # the Pallas layers (six kernels a layer; 138 launches a step against 228 and 318): the
-        # step under xla, pallas and pallas_layers, each in its own process, the four products
-        # alone over tilings and both weight layouts, then the pallas_layers step's profile
+    H)  # the Pallas layers (six kernels a layer; 138 launches a step against 318): the step
+        # under xla and pallas_layers, each in its own process, the four products alone over
+        # tilings and both weight layouts, then the pallas_layers step's profile
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step variants 290 rolling_variants.py --rows rolling_step,rolling_step_table \
-            --repeats 300 --timeout 95 --variant xla=serving --variant pallas=serving/pallas \
+        step variants 195 rolling_variants.py --rows rolling_step,rolling_step_table \
+            --repeats 300 --timeout 95 --variant xla=serving \
             --variant pallas_layers=serving/pallas_layers --results "$out/variants.md"
         step decode_gemms 170 bench_decode_gemms.py --repeats 200 \
             --blocks 16x256,32x256,64x256,32x512,16x512s4,16x256t,32x256t,64x256t,32x512ts4 \
