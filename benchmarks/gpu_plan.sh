@@ -9,8 +9,8 @@
 # cuBLAS prefill. Part F: the prefill against a baseline tree in the same lease. Part G: the
 # Pallas decode attention, alone and in the step against xla attention, and the pallas step's
 # profile (the step rows only: about 350 s). Part H: the step with the Pallas layers against
-# xla and pallas attention, the layers' products alone over block sizes, and the Pallas layers'
-# profile (about 540 s). Part I, after H: the goal rows under pallas_layers, with xla's as the
+# xla attention, the layers' products alone over tilings, and the Pallas layers' profile
+# (about 450 s). Part I, after H: the goal rows under pallas_layers, with xla's as the
 # baseline (about 550 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
