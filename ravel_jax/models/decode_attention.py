@@ -16,8 +16,9 @@ no read leaves the array); the last block is the T new keys, padded to a multipl
 masked keys. At pi0.5 size that is
 1 x 1 x 5 x 17 = 85 programs, each one [16, 64] tile of logits: an earlier form walked the keys
 in 5 programs and made the rolling step 1.27x slower (H200, 31e6ced). Each program writes its
-block's unnormalised output and its row maxima and sums; the join (one program per row block)
-rescales them to the rows' global maximum (a block whose keys are all masked gets weight
+block's unnormalised output and its row maxima and sums; the join (one program per row block
+and 32 head-dim columns, loading every block's partials at once: a loop over the 17 blocks took
+14 us a layer on the H100, fa20800) rescales them to the rows' global maximum (a block whose keys are all masked gets weight
 exp(MASK_VALUE - max) = 0) and writes the output.
 
 Numerics: logits and softmax in float32, as openpi; the unnormalised probabilities are rounded
@@ -28,6 +29,7 @@ with the einsum path to the value dtype's rounding, not bit for bit.
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -40,6 +42,7 @@ Array = jax.Array
 ROWS = 16  # query rows per program; Triton's smallest dot tile
 KEYS = 64  # cached keys per program (the default; a power of two, at least ROWS)
 MASK_VALUE = -2.3819763e38  # openpi's mask value, finite so that a fully masked block stays finite
+JOIN_COLUMNS = 32  # head-dim columns per program of the join (fewer where the head dim is)
 
 
 def _round_up(n: int, m: int) -> int:
@@ -118,30 +121,26 @@ def _kernel(
         attend(new_block(0), new_block(1), bias)
 
 
-def _join_kernel(acc_ref, max_ref, sum_ref, out_ref):
-    """One program: rows [16 r, 16 r + 16) of KV head k of batch b, joined over the key blocks.
+def _join_kernel(acc_ref, max_ref, sum_ref, out_ref, *, blocks: int, columns: int):
+    """One program: rows [16 r, 16 r + 16) of KV head k of batch b, columns [c C, c C + C) of
+    the head dim (C = `columns`), joined over the `blocks` key blocks in one pass: every
+    block's partials are loaded at once (no loop over the blocks, whose loads would wait on
+    each other).
 
-    acc_ref [B, K, J, R, H], max_ref and sum_ref [B, K, J, R] (float32); out_ref [B, K, R, H].
+    acc_ref [B, K, Jp, R, H], max_ref and sum_ref [B, K, Jp, R] (float32; Jp >= blocks a power
+    of two, the rows past `blocks` never written nor read); out_ref [B, K, R, H].
     """
-    b, k, r = pl.program_id(0), pl.program_id(1), pl.program_id(2)
+    b, k, r, c = pl.program_id(0), pl.program_id(1), pl.program_id(2), pl.program_id(3)
     rows = pl.ds(r * ROWS, ROWS)
-    blocks = max_ref.shape[2]
-    top = jax.lax.fori_loop(
-        0, blocks, lambda j, m: jnp.maximum(m, max_ref[b, k, j, rows]),
-        jnp.full((ROWS,), MASK_VALUE, jnp.float32),
-    )
-
-    def add(j, carry):
-        numerator, denominator = carry
-        weight = jnp.exp(max_ref[b, k, j, rows] - top)
-        numerator = numerator + weight[:, None] * acc_ref[b, k, j, rows, :]
-        return numerator, denominator + weight * sum_ref[b, k, j, rows]
-
-    head_dim = acc_ref.shape[-1]
-    numerator, denominator = jax.lax.fori_loop(
-        0, blocks, add, (jnp.zeros((ROWS, head_dim), jnp.float32), jnp.zeros((ROWS,), jnp.float32))
-    )
-    out_ref[b, k, rows, :] = (numerator / denominator[:, None]).astype(out_ref.dtype)
+    valid = jnp.arange(max_ref.shape[2]) < blocks
+    maxima = plgpu.load(max_ref.at[b, k, :, rows], mask=valid[:, None], other=MASK_VALUE)  # [Jp, 16]
+    sums = plgpu.load(sum_ref.at[b, k, :, rows], mask=valid[:, None], other=0)
+    span = pl.ds(c * columns, columns)
+    acc = plgpu.load(acc_ref.at[b, k, :, rows, span], mask=valid[:, None, None], other=0)
+    # A masked block (or a padded one) has weight exp(MASK_VALUE - top) = 0.
+    weight = jnp.exp(maxima - jnp.max(maxima, axis=0)[None, :])
+    numerator = jnp.sum(weight[:, :, None] * acc, axis=0)
+    out_ref[b, k, rows, span] = (numerator / jnp.sum(weight * sums, axis=0)[:, None]).astype(out_ref.dtype)
 
 
 def _check_cache(cache: Array, b: int, t: int, h: int, mask: Array, keys_per_block: int) -> None:
@@ -173,13 +172,16 @@ def _attend(new, cache, layer, mask, heads, out_dtype, keys_per_block, interpret
     bias = jnp.pad(bias, ((0, 0), (0, rows_padded - rows), (0, 0)), constant_values=MASK_VALUE)
     layer = jnp.reshape(jnp.asarray(layer, jnp.int32), (1,))
 
-    partial = jax.ShapeDtypeStruct((b, kv_heads, key_blocks, rows_padded), jnp.float32)
+    # The partials' block axis padded to a power of two, for the join's one-pass loads.
+    blocks_padded = 1 << (key_blocks - 1).bit_length()
+    join_columns = math.gcd(JOIN_COLUMNS, h)  # heads of 16 (the fixtures') take 16
+    partial = jax.ShapeDtypeStruct((b, kv_heads, blocks_padded, rows_padded), jnp.float32)
     partials = pl.pallas_call(
         functools.partial(
             _kernel, cache_len=cache_len, block=block, new_len=new_padded, qkv_rows=qkv_rows
         ),
         out_shape=(
-            jax.ShapeDtypeStruct((b, kv_heads, key_blocks, rows_padded, h), jnp.float32),
+            jax.ShapeDtypeStruct((b, kv_heads, blocks_padded, rows_padded, h), jnp.float32),
             partial,
             partial,
         ),
@@ -189,10 +191,10 @@ def _attend(new, cache, layer, mask, heads, out_dtype, keys_per_block, interpret
         name="decode_attention",
     )(layer, new, cache, bias)
     out = pl.pallas_call(
-        _join_kernel,
+        functools.partial(_join_kernel, blocks=key_blocks, columns=join_columns),
         out_shape=jax.ShapeDtypeStruct((b, kv_heads, rows_padded, h), out_dtype),
-        grid=(b, kv_heads, rows_padded // ROWS),
-        compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=1),
+        grid=(b, kv_heads, rows_padded // ROWS, h // join_columns),
+        compiler_params=plgpu.CompilerParams(num_warps=8, num_stages=1),
         interpret=interpret,
         name="decode_attention_join",
     )(*partials)
