@@ -12,7 +12,8 @@ step does:
 
 `xla` is the model's einsum path (the adaRMS norm, the product and the gated residual as jnp
 ops, which XLA compiles to a GEMM and fusions); `pallas_NxK` the kernel with N output columns
-and K inner elements per program step (`sS`, `wW` suffixes: S pipeline stages, W warps),
+and K inner elements per program step (`sS`, `wW`, `kP` suffixes: S pipeline stages, W
+warps, P programs splitting the inner dimension, `decode_gemms.Tiling`),
 `pallas_NxKt` the same on the weights stored transposed ([L, columns, inner]: each program's
 tile rows are runs of K contiguous elements, against N in the stored layout). A variant
 whose kernel fails to compile is reported as failed, and the others still run. Checked first: each variant's last layer against xla's
@@ -38,7 +39,7 @@ import numpy as np
 from bench_decode_attention import timed
 from report import markdown_table, provenance, publish
 
-from ravel_jax.models.decode_gemms import Rope, Tiling, matmul_residual, norm_matmul
+from ravel_jax.models.decode_gemms import Rope, Tiling, matmul_residual, norm_matmul, split_counters
 from ravel_jax.models.gemma import apply_rope, rms_normalize
 
 LAYERS, ROWS, WIDTH, HEADS, HEAD_DIM, MLP = 18, 10, 1024, 8, 256, 4096
@@ -89,24 +90,23 @@ def xla_product(product: str, x, modulation, w, h, layer: int):
 def pallas_product(product: str, x, modulation, w, h, layer: int, *, tiling, transposed, interpret):
     """The kernel's product; with `transposed`, w comes [L, columns, inner]."""
     _, _, geglu, normed = PRODUCTS[product]
-    blocks = dict(tiling=tiling, transposed=transposed, interpret=interpret)
+    blocks = dict(tiling=tiling, transposed=transposed, counters=split_counters(), interpret=interpret)
     if product == "qkv":
         rope = Rope(jnp.asarray(POSITIONS), HEAD_DIM, HEADS, 1)
-        return norm_matmul(x, modulation, w, layer, rope=rope, **blocks)
+        return norm_matmul(x, modulation, w, layer, rope=rope, **blocks)[0]
     if normed:
-        return norm_matmul(x, modulation, w, layer, geglu=geglu, **blocks)
-    return matmul_residual(h, w, x, modulation, layer, **blocks)
+        return norm_matmul(x, modulation, w, layer, geglu=geglu, **blocks)[0]
+    return matmul_residual(h, w, x, modulation, layer, **blocks)[0]
 
 
 def parse_block(text: str) -> tuple[Tiling, bool]:
-    """'NxK[t][sS][wW]' -> (Tiling(N, K, W or 4, S or 3), transposed): '32x256' ->
+    """'NxK[t][sS][wW][kP]' -> (the Tiling of NxK[sS][wW][kP], transposed): '32x256' ->
     (Tiling(32, 256), False); '16x512ts4' -> (Tiling(16, 512, num_stages=4), True)."""
-    match = re.fullmatch(r"(\d+)x(\d+)(t?)(?:s(\d+))?(?:w(\d+))?", text)
-    if match is None:
-        raise SystemExit(f"--blocks: {text!r} is not NxK[t][sS][wW] (e.g. 32x256, 32x256t, 16x512s4w2)")
-    n, k, transposed, stages, warps = match.groups()
-    tiling = Tiling(int(n), int(k), int(warps or Tiling().num_warps), int(stages or Tiling().num_stages))
-    return tiling, transposed == "t"
+    match = re.fullmatch(r"(\d+x\d+)(t?)(.*)", text)
+    try:
+        return Tiling.parse(match[1] + match[3]), match[2] == "t"
+    except (TypeError, ValueError):
+        raise SystemExit(f"--blocks: {text!r} is not NxK[t][sS][wW][kP] (e.g. 32x256, 32x256t, 16x512s4k2)") from None
 
 
 def every_layer(layer_fn, layers: int):
@@ -119,9 +119,9 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--products", default=",".join(PRODUCTS))
     parser.add_argument("--blocks", default="16x256,32x256,64x256,32x512,16x512s4,32x256t",
-                        help="comma-separated NxK[t][sS][wW]: output columns x inner elements per "
+                        help="comma-separated NxK[t][sS][wW][kP]: output columns x inner elements per "
                         "program step; t: on the weights stored transposed; S pipeline stages (3), W "
-                        "warps (4)")
+                        "warps (4), P programs splitting the inner dimension (1)")
     parser.add_argument("--layers", type=int, default=LAYERS)
     parser.add_argument("--interpret", action="store_true",
                         help="run the kernels in Pallas's interpreter (a check on the CPU, not a timing)")

@@ -43,6 +43,7 @@ from flax import nnx
 from report import markdown_table, provenance, publish
 
 from ravel_jax.config import Pi0Config
+from ravel_jax.models.decode_gemms import LAYER_TILINGS, parse_layer_tilings
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.observation import Observation
 from ravel_jax.rolling import PREFILL_COMPILER_OPTIONS, PREFILL_GEMMS, RollingConfig, RollingPolicy, temporal_offset
@@ -87,6 +88,22 @@ def benchmark_model_config(horizon: int, text_tokens: int, small: bool) -> Pi0Co
     return Pi0Config(
         pi05=True, action_horizon=horizon, max_token_len=text_tokens, offset_conditioning=True
     )
+
+
+def add_layer_tilings_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--layer-tilings", default="",
+        help="pallas_layers' product tilings to use instead of decode_gemms.LAYER_TILINGS', e.g. "
+        "qkv=32x256k4,down=16x256k8 (NxK[sS][wW][kP], decode_gemms.Tiling.parse)",
+    )
+
+
+def apply_layer_tilings(text: str) -> str:
+    """Puts --layer-tilings' entries into decode_gemms.LAYER_TILINGS (read when the kernels are
+    traced); returns a label for the tables, "" where none are given."""
+    tilings = parse_layer_tilings(text)
+    LAYER_TILINGS.update(tilings)
+    return f"tilings {text}" if tilings else ""
 
 
 def size_label(small: bool) -> str:
@@ -144,6 +161,7 @@ def main(argv=None) -> None:
     parser.add_argument("--label", default="", help="names this run's variant (flags)")
     parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
     parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla")
+    add_layer_tilings_argument(parser)
     parser.add_argument("--prefill-gemms", choices=PREFILL_GEMMS,
                         help="how encode_context's GEMMs compile (default: the layout's)")
     parser.add_argument("--results", help="Markdown file to append the table to")
@@ -151,6 +169,7 @@ def main(argv=None) -> None:
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--rows", help="comma-separated subset of rows to measure (default: all)")
     args = parser.parse_args(argv)
+    tilings_label = apply_layer_tilings(args.layer_tilings)
 
     rolling_config = RollingConfig(args.slots, args.actions_per_slot)
     model_config = benchmark_model_config(rolling_config.horizon, args.text_tokens, args.small)
@@ -282,7 +301,8 @@ def main(argv=None) -> None:
             roof = max(gflop * 1e9 / PEAK_FLOPS, mb * 1e6 / PEAK_BYTES) * 1e3
             roofline = [f"{gflop:.1f}", f"{mb:.0f}", f"{roof:.3f}"]
         table_rows.append([name, f"{median:.3f}", f"{p95:.3f}", f"{worst:.3f}", ratio, *roofline])
-    label = f", {policy.prefill_gemms} prefill GEMMs" + (f", {args.label}" if args.label else "")
+    parts = [f"{policy.prefill_gemms} prefill GEMMs", tilings_label, args.label]
+    label = "".join(f", {part}" for part in parts if part)
     publish(
         f"Rolling inference latency, {size_label(args.small)} ({args.layout} layout, {args.attention} attention{label})",
         f"{provenance()}; batch 1, 3 cameras, {args.text_tokens} text tokens, K={args.slots}, "

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-from bench_rolling import benchmark_model_config, random_observation
+from bench_rolling import add_layer_tilings_argument, apply_layer_tilings, benchmark_model_config, random_observation
 from flax import nnx
 from report import markdown_table, provenance, publish
 
@@ -206,12 +206,14 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--layout", choices=["serving", "stacked"], default="serving")
     parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla")
+    add_layer_tilings_argument(parser)
     parser.add_argument("--functions", default="rolling_step,rolling_step_table",
                         help=f"comma-separated, of {', '.join(FUNCTIONS)}")
     parser.add_argument("--target", type=Path, default=HERE / "h100_sxm.txtpb")
     parser.add_argument("--hlo", type=Path, help="folder to write each function's optimised HLO to")
     parser.add_argument("--results", help="Markdown file to append the table to")
     args = parser.parse_args(argv)
+    tilings_label = apply_layer_tilings(args.layer_tilings)
     wanted = args.functions.split(",")
     if unknown := sorted(set(wanted) - set(FUNCTIONS)):
         raise SystemExit(f"--functions: unknown {unknown}; known: {', '.join(FUNCTIONS)}")
@@ -238,7 +240,8 @@ def main(argv=None) -> None:
     kinds = ["gemm", "fusion", "attention", "triton", "copy"]
     kinds += sorted({k for counts, _ in rows.values() for k in counts} - set(kinds))
     publish(
-        f"Kernel launches per call, pi0.5 size, bf16 ({args.layout} layout, {args.attention} attention)",
+        f"Kernel launches per call, pi0.5 size, bf16 ({args.layout} layout, {args.attention} attention"
+        + (f", {tilings_label})" if tilings_label else ")"),
         provenance(card=f"Compiled for {args.target.stem} without a GPU (count_kernels.py; no autotuning)")
         + "; batch 1, 3 cameras, 200 text tokens, K=10, h=1.",
         markdown_table(

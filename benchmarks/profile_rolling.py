@@ -21,7 +21,10 @@ import time
 
 import jax
 import jax.numpy as jnp
-from bench_rolling import benchmark_model_config, random_observation, random_params, size_label
+from bench_rolling import (
+    add_layer_tilings_argument, apply_layer_tilings, benchmark_model_config, random_observation, random_params,
+    size_label,
+)
 from flax import nnx
 from report import markdown_table, provenance, publish
 
@@ -71,10 +74,12 @@ def main(argv=None) -> None:
     parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
     parser.add_argument("--function", choices=["rolling_step", "encode_context"], default="rolling_step")
     parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla")
+    add_layer_tilings_argument(parser)
     parser.add_argument("--hlo", help="file to write the compiled function's optimised HLO to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--results", help="Markdown file to append the tables to")
     args = parser.parse_args(argv)
+    tilings_label = apply_layer_tilings(args.layer_tilings)
 
     config = benchmark_model_config(horizon=10, text_tokens=200, small=args.small)
     graphdef, params = random_params(config, seed=0)
@@ -120,7 +125,8 @@ def main(argv=None) -> None:
     steps = args.steps
     top = sorted(by_name.items(), key=lambda kv: -kv[1][1])[: args.top]
     publish(
-        f"{args.function} profile, {size_label(args.small)} ({args.layout} layout, {args.attention} attention)",
+        f"{args.function} profile, {size_label(args.small)} ({args.layout} layout, {args.attention} attention"
+        + (f", {tilings_label})" if tilings_label else ")"),
         f"{provenance()}; {steps} calls under jax.profiler.trace.",
         [
             markdown_table(

@@ -12,7 +12,7 @@ from flax import nnx
 from ravel_jax.config import fixture_config
 from ravel_jax.models import gemma
 from ravel_jax.models.decode_attention import decode_attention, decode_attention_qkv
-from ravel_jax.models.decode_gemms import Rope, matmul_residual, norm_matmul
+from ravel_jax.models.decode_gemms import Rope, Tiling, matmul_residual, norm_matmul, split_counters
 from ravel_jax.models.gemma import apply_rope, rms_normalize
 from ravel_jax.observation import Observation
 from ravel_jax.models.serving import set_attention, to_serving_layout
@@ -126,6 +126,44 @@ def test_shapes_that_disagree_are_named():
         matmul_residual(jnp.zeros((9, INNER)), jnp.zeros((LAYERS, INNER, WIDTH)), x, modulation, 0, interpret=True)
 
 
+def test_split_k_adds_the_splits_partials_and_leaves_the_counters_zeroed():
+    """Each product with its inner dimension split over 2 to 8 programs: the last to finish a
+    tile adds the partials and runs the epilogue; the counters, shared by the calls one after
+    another, end at 0. (The interpreter runs the programs in order, so this checks the sums and
+    the tickets, not the GPU's memory ordering.)"""
+    x, modulation, w, key = operands(10, 256)
+    h, w_out = jax.random.normal(key, (10, INNER)), jax.random.normal(jax.random.key(5), (LAYERS, INNER, WIDTH)) / 8
+    rope = Rope(jnp.arange(10) + 900, 32, 6, 1)
+    whole, split = Tiling(block_k=16), lambda n: Tiling(block_k=16, splits=n)  # noqa: E731
+    counters = split_counters(64)
+    calls = [
+        lambda tiling, c: norm_matmul(x, modulation, w[..., :160], 1, tiling=tiling, counters=c, interpret=True),
+        lambda tiling, c: norm_matmul(x, modulation, w, 2, geglu=True, tiling=tiling, counters=c, interpret=True),
+        lambda tiling, c: norm_matmul(x, modulation, w, 0, rope=rope, tiling=tiling, counters=c, interpret=True),
+        lambda tiling, c: matmul_residual(h, w_out, x, modulation, 1, tiling=tiling, counters=c, interpret=True),
+    ]
+    for call, splits in zip(calls, [4, 2, 4, 8]):
+        expected, _ = call(whole, counters)
+        got, counters = call(split(splits), counters)
+        assert got.shape == expected.shape
+        # float32 partials added in another order; a split left out moves outputs of order 1 by ~0.5
+        np.testing.assert_allclose(got, expected, rtol=0, atol=2e-6)
+        np.testing.assert_array_equal(counters, 0)
+
+
+def test_split_k_needs_counters_and_whole_steps():
+    x, modulation, w, _ = operands(10, 160)
+    with pytest.raises(ValueError, match=r"norm_plain: split-K \(splits = 2\) needs counters"):
+        norm_matmul(x, modulation, w, 0, tiling=Tiling(block_k=16, splits=2), interpret=True)
+    with pytest.raises(ValueError, match="splits = 3 must divide the inner dimension's 4 steps of block_k"):
+        norm_matmul(x, modulation, w, 0, tiling=Tiling(block_k=16, splits=3), counters=split_counters(), interpret=True)
+    with pytest.raises(ValueError, match=r"counters must be int32 \[T\] with T >= 5 output tiles, found int32 \(4,\)"):
+        norm_matmul(x, modulation, w, 0, tiling=Tiling(block_k=16, splits=2), counters=split_counters(4), interpret=True)
+    with pytest.raises(ValueError, match="tiling '32x' is not NxK"):
+        Tiling.parse("32x")
+    assert Tiling.parse("16x512s4w2k8") == Tiling(16, 512, num_warps=2, num_stages=4, splits=8)
+
+
 def wide_heads_config():
     """The fixture config with heads of 32 (pallas_layers pairs 16 columns half a head apart)."""
     config = fixture_config(dtype="float32")
@@ -199,6 +237,26 @@ def test_pallas_layers_run_pi0s_plain_norms(random_model):
     assert np.abs(expected).max() > 1
     # velocity values up to ~10 at this weight scale
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_pallas_layers_with_split_k_products_match_xla(models, monkeypatch):
+    """Every product of the layers split over its inner dimension (the counters travel through
+    the layers): the cached call still agrees with the XLA layers."""
+    split = {"qkv": 4, "out": 8, "gate_up": 2, "down": 4}  # of 4, 16, 4 and 8 steps of 16
+    for product, splits in split.items():
+        monkeypatch.setitem(gemma.LAYER_TILINGS, product, Tiling(16, 16, splits=splits))
+    used = []
+    for name in ("norm_matmul", "matmul_residual"):
+        kernel = getattr(gemma, name)
+
+        def recorded(*args, kernel=kernel, **kwargs):
+            used.append(kwargs["tiling"].splits)
+            return kernel(*args, **kwargs)
+
+        monkeypatch.setattr(gemma, name, recorded)
+    model, fused = models
+    np.testing.assert_allclose(cached_outputs(fused, True), cached_outputs(model, True), rtol=1e-4, atol=1e-4)
+    assert used == [4, 8, 2, 4]  # the layer body, traced once
 
 
 def test_pallas_layers_rolling_updates_from_a_modulation_table_match_xla(random_model):

@@ -32,6 +32,7 @@ bit for bit.
 from __future__ import annotations
 
 import functools
+import re
 from typing import NamedTuple
 
 import jax
@@ -42,6 +43,7 @@ from jax.experimental.pallas import triton as plgpu
 Array = jax.Array
 
 ROWS = 16  # output rows per program; Triton's smallest dot tile
+COUNTERS = 1024  # split-K tile counters of `split_counters` (pi0.5's products have at most 256 tiles)
 # openpi's RMSNorm epsilon and RoPE base, which `gemma` takes from here (this module cannot import
 # gemma, which imports it).
 RMS_EPS = 1e-6
@@ -74,22 +76,50 @@ def _store_tile(ref, row0, m: int, start, value: Array) -> None:
 
 class Tiling(NamedTuple):
     """How a product's programs are cut: block_n output columns per program (with RoPE, per
-    half of a column pair), block_k inner elements per pipelined step, and Triton's warps and
-    pipeline stages per program. block_n and block_k shrink to the largest powers of two that
-    divide their dimensions."""
+    half of a column pair), block_k inner elements per pipelined step, Triton's warps and
+    pipeline stages per program, and `splits`, the programs that share one output tile's inner
+    dimension (split-K, see `_finish`). block_n and block_k shrink to the largest powers of two
+    that divide their dimensions; splits must divide the inner dimension's steps."""
 
     block_n: int = 32
     block_k: int = 256
     num_warps: int = 4
     num_stages: int = 3
+    splits: int = 1
 
     def compiler_params(self):
         return plgpu.CompilerParams(num_warps=self.num_warps, num_stages=self.num_stages)
 
+    @classmethod
+    def parse(cls, text: str) -> Tiling:
+        """'NxK[sS][wW][kP]': N x K blocks, S stages, W warps, P splits (the defaults where left
+        out); '16x256k4' is Tiling(16, 256, splits=4)."""
+        match = re.fullmatch(r"(\d+)x(\d+)(?:s(\d+))?(?:w(\d+))?(?:k(\d+))?", text)
+        if match is None:
+            raise ValueError(f"tiling {text!r} is not NxK[sS][wW][kP] (e.g. 32x256, 16x512s4w2, 32x256k4)")
+        n, k, stages, warps, splits = match.groups()
+        default = cls()
+        return cls(
+            int(n), int(k), int(warps or default.num_warps), int(stages or default.num_stages),
+            int(splits or default.splits),
+        )
+
 
 # Each product's tiling in `gemma.Layers.cached_layer`, by the names of
-# benchmarks/bench_decode_gemms.py.
+# benchmarks/bench_decode_gemms.py (whose --layer-tilings, as the other benchmarks', replaces
+# entries through `parse_layer_tilings`).
 LAYER_TILINGS = {"qkv": Tiling(), "out": Tiling(), "gate_up": Tiling(), "down": Tiling()}
+
+
+def parse_layer_tilings(text: str) -> dict[str, Tiling]:
+    """'qkv=32x256k4,down=16x256k8' -> {"qkv": Tiling(32, 256, splits=4), "down": ...}."""
+    tilings = {}
+    for item in filter(None, text.split(",")):
+        product, _, tiling = item.partition("=")
+        if product not in LAYER_TILINGS:
+            raise ValueError(f"layer tilings: unknown product {product!r}; known: {', '.join(LAYER_TILINGS)}")
+        tilings[product] = Tiling.parse(tiling)
+    return tilings
 
 
 class Rope(NamedTuple):
@@ -111,24 +141,91 @@ def _weight_product(a: Array, w_ref, layer, inner, columns, transposed: bool) ->
     return plgpu.dot(a, w_ref[layer, inner, columns].astype(a.dtype))
 
 
+class _Split(NamedTuple):
+    """A program's share of a split-K product (static but for the refs): `splits` programs
+    per output tile, program_id(2) this one's; partial_ref [S, R, C] float32 (R the rows
+    rounded up to 16), counter_ref [T] int32 (one per output tile, 0 between calls)."""
+
+    splits: int
+    interpret: bool
+    partial_ref: object = None
+    counter_ref: object = None
+
+
+def _steps(split: _Split, steps: int):
+    """(first step, steps) of this program's share of the inner dimension's `steps`."""
+    share = steps // split.splits
+    return (pl.program_id(2) * share if split.splits > 1 else 0), share
+
+
+def _finish(split: _Split, row0, tile, acc, starts, epilogue) -> None:
+    """Hands the tile's sums to `epilogue` (which stores them): this program's `acc` (one
+    [16, block_n] per column start in `starts`) when it made the whole inner dimension; with
+    split-K, every program stores its partial sums and takes a ticket from the tile's counter,
+    and the last to arrive adds the S partials in the order of their splits (so the sum does
+    not depend on which program came last), runs the epilogue and takes the S tickets back (the counter is 0 again).
+
+    The partials reach the last program through L2: each program's stores, then a barrier of
+    its threads, then its counter increment (an acquire-release atomic at GPU scope); the last
+    program reads them with volatile loads, which L1 does not serve (jax 0.11.2's Triton
+    lowering rejects both spellings of the .cg cache modifier). The interpreter runs programs
+    one after another and has no barrier to run.
+    """
+    if split.splits == 1:
+        epilogue(acc)
+        return
+    rows = pl.ds(row0, ROWS)
+    block_n = acc[0].shape[1]
+    for a, first in zip(acc, starts):
+        split.partial_ref[pl.program_id(2), rows, pl.ds(first, block_n)] = a
+    if not split.interpret:
+        plgpu.debug_barrier()
+    arrived = plgpu.atomic_add(split.counter_ref, (tile,), jnp.ones((), jnp.int32))
+
+    @pl.when(arrived == split.splits - 1)
+    def _last():
+        def total(first):
+            parts = (
+                plgpu.load(split.partial_ref.at[jnp.int32(t), rows, pl.ds(first, block_n)], volatile=True)
+                for t in range(split.splits)
+            )
+            return functools.reduce(jnp.add, parts)
+
+        epilogue(tuple(total(first) for first in starts))
+        plgpu.atomic_add(split.counter_ref, (tile,), jnp.full((), -split.splits, jnp.int32))
+
+
+def _split_refs(split: _Split, refs) -> tuple[_Split, list]:
+    """Splits the kernel's trailing refs (..., [counters in], out, [partials, counters out])
+    into the split's refs and the rest (..., out)."""
+    if split.splits == 1:
+        return split, list(refs)
+    *rest, _counters_in, out_ref, partial_ref, counter_ref = refs
+    return split._replace(partial_ref=partial_ref, counter_ref=counter_ref), [*rest, out_ref]
+
+
 def _norm_matmul_kernel(
-    layer_ref, x_ref, mod_ref, w_ref, *refs, block_n, block_k, epilogue, rope, transposed
+    layer_ref, x_ref, mod_ref, w_ref, *refs, block_n, block_k, epilogue, rope, transposed, split
 ):
     """One program: rows [16 i, 16 i + 16) by output column block j.
 
     layer_ref [1] int32; x_ref [M, D]; mod_ref [L, M, 3D]; w_ref [L, D, C] (transposed:
     [L, C, D]); with RoPE a
-    positions_ref [M] int32; out_ref [M, N]. Columns made per program, by `epilogue`:
+    positions_ref [M] int32; out_ref [M, N]; with split-K, `_Split`'s refs around out_ref.
+    Columns made per program, by `epilogue`:
       "plain": [block_n j, block_n j + block_n) of C = N;
       "geglu": block j of the gate half and of the up half of C = 2N, out = gelu(gate) * up;
       "rope": block j of the pairs (c, c + H / 2) within each head's H columns, C = N, each
         pair rotated by its row's position (`gemma.apply_rope`) where the head is q or k.
     """
+    split, refs = _split_refs(split, refs)
     *positions_ref, out_ref = refs
     row0, j = pl.program_id(0) * ROWS, pl.program_id(1)
+    tile = pl.program_id(0) * pl.num_programs(1) + j
     layer = layer_ref[0]
     m, width = x_ref.shape
     steps = width // block_k
+    first_step, share = _steps(split, steps)
     squares = jax.lax.fori_loop(
         0, steps, lambda s, acc: acc + jnp.sum(jnp.square(_tile(x_ref, row0, m, s * block_k, block_k)), axis=1),
         jnp.zeros((ROWS,), jnp.float32),
@@ -144,7 +241,7 @@ def _norm_matmul_kernel(
         starts = (head * rope.head_dim + within, head * rope.head_dim + within + half)
 
     def step(s, acc):
-        start = s * block_k
+        start = (first_step + s) * block_k
         scale = _tile(mod_ref, row0, m, start, block_k, layer=layer)
         shift = _tile(mod_ref, row0, m, width + start, block_k, layer=layer)
         y = (_tile(x_ref, row0, m, start, block_k) * inverse_rms * (1 + scale) + shift).astype(x_ref.dtype)
@@ -155,49 +252,60 @@ def _norm_matmul_kernel(
         )
 
     zeros = tuple(jnp.zeros((ROWS, block_n), jnp.float32) for _ in starts)
-    acc = jax.lax.fori_loop(0, steps, step, zeros)
-    if epilogue == "plain":
-        _store_tile(out_ref, row0, m, starts[0], acc[0])
-    elif epilogue == "geglu":
-        _store_tile(out_ref, row0, m, starts[0], jax.nn.gelu(acc[0], approximate=True) * acc[1])
-    else:
-        valid = row0 + jnp.arange(ROWS) < m
-        positions = plgpu.load(positions_ref[0].at[pl.ds(row0, ROWS)], mask=valid, other=0)
-        exponents = (2.0 / rope.head_dim) * (within + jnp.arange(block_n)).astype(jnp.float32)
-        radians = positions.astype(jnp.float32)[:, None] / jnp.power(ROPE_MAX_WAVELENGTH, exponents)[None, :]
-        sin, cos = jnp.sin(radians), jnp.cos(radians)
+    acc = jax.lax.fori_loop(0, share, step, zeros)
 
-        def store(first, second, scale=1.0):
-            _store_tile(out_ref, row0, m, starts[0], first * scale)
-            _store_tile(out_ref, row0, m, starts[1], second * scale)
+    def finish(acc):
+        if epilogue == "plain":
+            _store_tile(out_ref, row0, m, starts[0], acc[0])
+        elif epilogue == "geglu":
+            _store_tile(out_ref, row0, m, starts[0], jax.nn.gelu(acc[0], approximate=True) * acc[1])
+        else:
+            valid = row0 + jnp.arange(ROWS) < m
+            positions = plgpu.load(positions_ref[0].at[pl.ds(row0, ROWS)], mask=valid, other=0)
+            exponents = (2.0 / rope.head_dim) * (within + jnp.arange(block_n)).astype(jnp.float32)
+            radians = positions.astype(jnp.float32)[:, None] / jnp.power(ROPE_MAX_WAVELENGTH, exponents)[None, :]
+            sin, cos = jnp.sin(radians), jnp.cos(radians)
 
-        rotated = (acc[0] * cos - acc[1] * sin, acc[1] * cos + acc[0] * sin)
-        pl.when(head < rope.q_heads)(lambda: store(*rotated, rope.head_dim**-0.5))
-        pl.when((head >= rope.q_heads) & (head < rope.q_heads + rope.k_heads))(lambda: store(*rotated))
-        pl.when(head >= rope.q_heads + rope.k_heads)(lambda: store(*acc))
+            def store(first, second, scale=1.0):
+                _store_tile(out_ref, row0, m, starts[0], first * scale)
+                _store_tile(out_ref, row0, m, starts[1], second * scale)
+
+            rotated = (acc[0] * cos - acc[1] * sin, acc[1] * cos + acc[0] * sin)
+            pl.when(head < rope.q_heads)(lambda: store(*rotated, rope.head_dim**-0.5))
+            pl.when((head >= rope.q_heads) & (head < rope.q_heads + rope.k_heads))(lambda: store(*rotated))
+            pl.when(head >= rope.q_heads + rope.k_heads)(lambda: store(*acc))
+
+    _finish(split, row0, tile, acc, starts, finish)
 
 
-def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, out_ref, *, block_n, block_k, transposed):
+def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, block_n, block_k, transposed, split):
     """One program: rows [16 i, 16 i + 16) by columns [block_n j, block_n j + block_n).
 
     layer_ref [1] int32; h_ref [M, F]; w_ref [L, F, D] (transposed: [L, D, F]); x_ref [M, D];
-    mod_ref [L, M, 3D] (the
-    gate is its last D columns); out_ref [M, D].
+    mod_ref [L, M, 3D] (the gate is its last D columns); out_ref [M, D]; with split-K,
+    `_Split`'s refs around out_ref.
     """
+    split, (out_ref,) = _split_refs(split, refs)
     row0, j = pl.program_id(0) * ROWS, pl.program_id(1)
+    tile = pl.program_id(0) * pl.num_programs(1) + j
     layer = layer_ref[0]
     m, inner = h_ref.shape
     width = x_ref.shape[1]
+    first_step, share = _steps(split, inner // block_k)
 
     def step(s, acc):
-        start = s * block_k
+        start = (first_step + s) * block_k
         h = _tile(h_ref, row0, m, start, block_k).astype(x_ref.dtype)
         return acc + _weight_product(h, w_ref, layer, pl.ds(start, block_k), pl.ds(j * block_n, block_n), transposed)
 
-    acc = jax.lax.fori_loop(0, inner // block_k, step, jnp.zeros((ROWS, block_n), jnp.float32))
+    acc = jax.lax.fori_loop(0, share, step, jnp.zeros((ROWS, block_n), jnp.float32))
     columns = j * block_n
-    gate = _tile(mod_ref, row0, m, 2 * width + columns, block_n, layer=layer)
-    _store_tile(out_ref, row0, m, columns, _tile(x_ref, row0, m, columns, block_n) + gate * acc)
+
+    def finish(acc):
+        gate = _tile(mod_ref, row0, m, 2 * width + columns, block_n, layer=layer)
+        _store_tile(out_ref, row0, m, columns, _tile(x_ref, row0, m, columns, block_n) + gate * acc[0])
+
+    _finish(split, row0, tile, (acc,), (columns,), finish)
 
 
 def _check(name: str, x: Array, modulation: Array, w: Array, inner: int, width: int, transposed: bool) -> int:
@@ -221,10 +329,45 @@ def _layer(layer) -> Array:
     return jnp.reshape(jnp.asarray(layer, jnp.int32), (1,))
 
 
+def split_counters(size: int = COUNTERS) -> Array:
+    """The zeroed tile counters [size] int32 that split-K products take and give back zeroed
+    (one array serves a whole cached call's products, one after another)."""
+    return jnp.zeros((size,), jnp.int32)
+
+
+def _launch(kernel, operands, out_shape, grid, tiling: Tiling, steps: int, columns: int, counters, interpret, name):
+    """Runs `kernel` over grid (row blocks, column blocks) x tiling.splits. Returns the output,
+    or (output, counters) where `counters` is given (a split-K product needs it: `columns` is
+    then the partials' width, the kernel's weight columns)."""
+    splits = tiling.splits
+    if splits < 1 or steps % splits:
+        raise ValueError(f"{name}: splits = {splits} must divide the inner dimension's {steps} steps of block_k")
+    kernel = functools.partial(kernel, split=_Split(splits, interpret))
+    params = dict(grid=(*grid, splits), compiler_params=tiling.compiler_params(), interpret=interpret, name=name)
+    if splits == 1:
+        out = pl.pallas_call(kernel, out_shape=out_shape, **params)(*operands)
+        return out if counters is None else (out, counters)
+    if counters is None:
+        raise ValueError(f"{name}: split-K (splits = {splits}) needs counters (decode_gemms.split_counters())")
+    tiles = grid[0] * grid[1]
+    if counters.ndim != 1 or counters.dtype != jnp.int32 or counters.shape[0] < tiles:
+        raise ValueError(
+            f"{name}: counters must be int32 [T] with T >= {tiles} output tiles, "
+            f"found {counters.dtype} {counters.shape}"
+        )
+    partials = jax.ShapeDtypeStruct((splits, grid[0] * ROWS, columns), jnp.float32)
+    counter_shape = jax.ShapeDtypeStruct(counters.shape, counters.dtype)
+    out, _, counters = pl.pallas_call(
+        kernel, out_shape=(out_shape, partials, counter_shape), input_output_aliases={len(operands): 2}, **params
+    )(*operands, counters)
+    return out, counters
+
+
 def norm_matmul(
     x: Array, modulation: Array, w: Array, layer: Array | int, *, geglu: bool = False,
-    rope: Rope | None = None, transposed: bool = False, tiling: Tiling = Tiling(), interpret: bool = False,
-) -> Array:
+    rope: Rope | None = None, transposed: bool = False, tiling: Tiling = Tiling(), counters: Array | None = None,
+    interpret: bool = False,
+) -> Array | tuple[Array, Array]:
     """norm(x) @ w[layer]; or GeGLU, gelu_tanh(norm(x) @ W_gate) * (norm(x) @ W_up); or the
     q/k/v projection with RoPE applied to q and k and q scaled by H^-0.5.
 
@@ -239,11 +382,13 @@ def norm_matmul(
       transposed: w is stored [L, N, D] (or [L, 2N, D]), each output column's weights one
         contiguous run.
       tiling: the programs' blocks (block_n divides N, with rope H / 2; block_k divides D),
-        warps and pipeline stages.
+        warps, pipeline stages and split-K factor.
+      counters: `split_counters()` (or what the last product gave back); needed with
+        tiling.splits > 1.
       interpret: run in Pallas's interpreter (any backend, slow), for checking on the CPU.
 
     Returns:
-      [M, N] in x's dtype.
+      [M, N] in x's dtype; with counters, ([M, N], the counters, zeroed again).
     """
     rows, width = x.shape[-2:]
     columns = _check("norm_matmul", x, modulation, w, width, width, transposed)
@@ -267,32 +412,31 @@ def norm_matmul(
         blocks = columns // block_n
     block_k = _block(width, tiling.block_k, "norm_matmul: width")
     epilogue = "geglu" if geglu else "plain" if rope is None else "rope"
-    return pl.pallas_call(
-        functools.partial(
-            _norm_matmul_kernel, block_n=block_n, block_k=block_k, epilogue=epilogue, rope=rope,
-            transposed=transposed,
-        ),
-        out_shape=jax.ShapeDtypeStruct((rows, columns), x.dtype),
-        grid=(_row_blocks(rows), blocks),
-        compiler_params=tiling.compiler_params(),
-        interpret=interpret,
-        name=f"norm_{epilogue}",
-    )(*operands)
+    kernel = functools.partial(
+        _norm_matmul_kernel, block_n=block_n, block_k=block_k, epilogue=epilogue, rope=rope, transposed=transposed
+    )
+    out_shape = jax.ShapeDtypeStruct((rows, columns), x.dtype)
+    weight_columns = 2 * columns if geglu else columns
+    return _launch(
+        kernel, operands, out_shape, (_row_blocks(rows), blocks), tiling, width // block_k, weight_columns,
+        counters, interpret, f"norm_{epilogue}",
+    )
 
 
 def matmul_residual(
     h: Array, w: Array, x: Array, modulation: Array, layer: Array | int, *, transposed: bool = False,
-    tiling: Tiling = Tiling(), interpret: bool = False,
-) -> Array:
+    tiling: Tiling = Tiling(), counters: Array | None = None, interpret: bool = False,
+) -> Array | tuple[Array, Array]:
     """x + gate * (h @ w[layer]), the gate the last third of modulation[layer]'s rows.
 
     Args:
       h: [M, F]; w: [L, F, D] (transposed: [L, D, F]); x: [M, D] (the residual stream);
       modulation [L, M, 3D].
-      layer, transposed, tiling, interpret: as `norm_matmul` (block_k divides F, block_n D).
+      layer, transposed, tiling, counters, interpret: as `norm_matmul` (block_k divides F,
+        block_n D).
 
     Returns:
-      [M, D] in x's dtype.
+      [M, D] in x's dtype; with counters, ([M, D], the counters, zeroed again).
     """
     rows, width = x.shape
     columns = _check("matmul_residual", x, modulation, w, h.shape[-1], width, transposed)
@@ -303,11 +447,9 @@ def matmul_residual(
         )
     block_n = _block(width, tiling.block_n, "matmul_residual: width")
     block_k = _block(h.shape[1], tiling.block_k, "matmul_residual: inner dimension")
-    return pl.pallas_call(
-        functools.partial(_matmul_residual_kernel, block_n=block_n, block_k=block_k, transposed=transposed),
-        out_shape=jax.ShapeDtypeStruct((rows, width), x.dtype),
-        grid=(_row_blocks(rows), width // block_n),
-        compiler_params=tiling.compiler_params(),
-        interpret=interpret,
-        name="matmul_residual",
-    )(_layer(layer), h, w, x, modulation)
+    kernel = functools.partial(_matmul_residual_kernel, block_n=block_n, block_k=block_k, transposed=transposed)
+    return _launch(
+        kernel, (_layer(layer), h, w, x, modulation), jax.ShapeDtypeStruct((rows, width), x.dtype),
+        (_row_blocks(rows), width // block_n), tiling, h.shape[1] // block_k, width, counters, interpret,
+        "matmul_residual",
+    )

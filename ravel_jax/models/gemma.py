@@ -30,7 +30,7 @@ from flax import nnx
 from ravel_jax.config import GemmaConfig
 from ravel_jax.models.decode_attention import MASK_VALUE, decode_attention, decode_attention_qkv
 from ravel_jax.models.decode_gemms import (
-    LAYER_TILINGS, RMS_EPS, ROPE_MAX_WAVELENGTH, Rope, matmul_residual, norm_matmul,
+    LAYER_TILINGS, RMS_EPS, ROPE_MAX_WAVELENGTH, Rope, matmul_residual, norm_matmul, split_counters,
 )
 from ravel_jax.models.linear import Dense, lecun_normal, zeros
 from ravel_jax.models.scan import scan_layer_range, scan_layers
@@ -397,7 +397,7 @@ class Layers(nnx.Module):
             out.append(gated_residual(x, self._part("mlp", i)(y), gate))
         return out, kv
 
-    def cached_layer(self, index, xs, positions, mask, modulation_rows, cache: LayerCache):
+    def cached_layer(self, index, xs, positions, mask, modulation_rows, cache: LayerCache, counters):
         """Layer `index` of a cached call with one expert present, as six Pallas kernels: the
         normed q/k/v projection with RoPE, `decode_attention_qkv`'s two (reading q, k and v in
         the projection's rows), the output projection with its gated residual, the normed GeGLU
@@ -407,7 +407,8 @@ class Layers(nnx.Module):
 
         xs: per expert, [B, T, D] for the one present, None for the others; modulation_rows:
         that expert's (pre-attention, pre-ffw) modulation stacks [L, B * T, 3D]
-        (`cached_modulation_rows`). Returns (new xs, this layer's k, v), as `__call__`.
+        (`cached_modulation_rows`); counters: the split-K products' tile counters
+        (`decode_gemms.split_counters`). Returns (new xs, this layer's k, v, counters).
         """
         (i,) = [i for i, x in enumerate(xs) if x is not None]
         suffix = "" if i == 0 else f"_{i}"
@@ -431,20 +432,21 @@ class Layers(nnx.Module):
         rope = Rope(positions.reshape(b * t), attn.head_dim, heads, attn.num_kv_heads)
 
         def kernel(product):  # the product's tiling (decode_gemms.LAYER_TILINGS) and the mode
-            return dict(tiling=LAYER_TILINGS[product], interpret=attn.interpret)
+            return dict(tiling=LAYER_TILINGS[product], counters=counters, interpret=attn.interpret)
 
-        projected = norm_matmul(rows, attention_rows, qkv_proj.w[...], index, rope=rope, **kernel("qkv"))
+        projected, counters = norm_matmul(rows, attention_rows, qkv_proj.w[...], index, rope=rope, **kernel("qkv"))
         projected = projected.reshape(b, t, -1)
         encoded = decode_attention_qkv(projected, cache.stack, cache.layer, mask, heads, interpret=attn.interpret)
         k, v = jnp.split(projected.reshape(b, t, -1, attn.head_dim)[:, :, heads:], 2, axis=2)
         out_w = attn._out(i).w[...]
         out_w = out_w.reshape(out_w.shape[0], -1, out_w.shape[-1])  # [L, N H, D]
-        rows = matmul_residual(encoded.reshape(b * t, -1), out_w, rows, attention_rows, index, **kernel("out"))
-        hidden = norm_matmul(rows, ffw_rows, mlp.gate_up[...], index, geglu=True, **kernel("gate_up"))
-        rows = matmul_residual(hidden, mlp.linear[...], rows, ffw_rows, index, **kernel("down"))
+        encoded = encoded.reshape(b * t, -1)
+        rows, counters = matmul_residual(encoded, out_w, rows, attention_rows, index, **kernel("out"))
+        hidden, counters = norm_matmul(rows, ffw_rows, mlp.gate_up[...], index, geglu=True, **kernel("gate_up"))
+        rows, counters = matmul_residual(hidden, mlp.linear[...], rows, ffw_rows, index, **kernel("down"))
         out = list(xs)
         out[i] = rows.reshape(b, t, width)
-        return out, KVCache.stack(k, v)
+        return out, KVCache.stack(k, v), counters
 
     def cached_modulation_rows(self, i: int, rows: int, modulation: Modulation | None):
         """Expert i's (pre-attention, pre-ffw) norms as `decode_gemms` stacks [L, rows, 3D]:
@@ -569,13 +571,19 @@ class Gemma(nnx.Module):
             (i,) = present
             b, t = xs[i].shape[:2]
             fused_rows = self.layers.cached_modulation_rows(i, b * t, modulations[i])
+            # The split-K products' tile counters ride last in the carry, zeroed once a call.
+            xs = [*xs, split_counters()]
 
         def body(layer, carry, per_layer):
             index, layer_modulations = per_layer
             layer_cache = None if cache is None else LayerCache(cache.kv, index)
             if fused_rows is not None:
                 # The whole stack, closed over: the kernels index it by layer.
-                return self.layers.cached_layer(index, carry, positions, mask, fused_rows, layer_cache)
+                *streams, counters = carry
+                streams, kv, counters = self.layers.cached_layer(
+                    index, streams, positions, mask, fused_rows, layer_cache, counters
+                )
+                return [*streams, counters], kv
             return layer(carry, positions, mask, layer_modulations, layer_cache)
 
         # A NumPy constant, not an iota: XLA folds a constant's slices, and each layer's index
@@ -585,6 +593,8 @@ class Gemma(nnx.Module):
             xs, kv = self._scan_with_adapters(body, xs, per_layer, adapters, remat)
         else:
             xs, kv = scan_layers(self.layers, body, xs, per_layer, remat=remat, unroll=self.unroll)
+        if fused_rows is not None:
+            xs = xs[:-1]
         outs = []
         for i, x in enumerate(xs):
             if x is None:
