@@ -11,18 +11,19 @@
 # profile (the step rows only: about 350 s). Part H: the step with the Pallas layers against
 # xla attention, the layers' products alone over tilings, and the Pallas layers' profile
 # (about 450 s). Part I, after H: the goal rows under pallas_layers, with xla's as the
-# baseline (about 550 s).
+# baseline (about 550 s). Part J: split-K tilings of the Pallas layers in the step, their
+# profiles and the goal rows under one (about 500 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -114,6 +115,34 @@ case $part in
             --rows rolling_step,sync_full_10,first_action_rolling,first_action_full,sync_rolling_10,rolling_step_table \
             --repeats 200 --prefill-repeats 20 --results "$out/rolling_xla.md"
         ;;
+    J)  # split-K for the Pallas layers' products, after H (the 32- and 40-program products ran at
+        # a quarter of the 128-program one's bandwidth) and the join that loads every key block
+        # at once: the step under xla and pallas_layers, then pallas_layers under five tilings
+        # (programs per product: qkv, out, gate_up, down), each in its own process, the
+        # profiles of the default and of tiling A, then the goal rows under tiling A
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step variants 150 rolling_variants.py --rows rolling_step,rolling_step_table \
+            --repeats 300 --timeout 70 --variant xla=serving \
+            --variant pallas_layers=serving/pallas_layers --results "$out/variants.md"
+        tilings_A=qkv=32x256k4,out=32x256k4,gate_up=32x256k2,down=32x256k8  # 160 128 256 256
+        tilings_B=qkv=16x256k2,out=16x256k4,gate_up=32x256k2,down=16x256k8  # 160 256 256 512
+        tilings_C=qkv=32x256k2,out=32x256k2,gate_up=32x256,down=32x256k4  # 80 64 128 128
+        tilings_D=qkv=32x128k4,out=32x128k8,gate_up=32x128k4,down=32x128k16  # 160 256 512 512
+        tilings_E=qkv=32x256k4,out=32x256k8,gate_up=64x256k4,down=32x256k16  # 160 256 256 512
+        for t in A B C D E; do
+            tilings=tilings_$t
+            step "tilings_$t" 55 bench_rolling.py --layout serving --attention pallas_layers \
+                --layer-tilings "${!tilings}" --rows rolling_step,rolling_step_table --repeats 300 \
+                --prefill-repeats 5 --label "tiling $t" --results "$out/tilings.md"
+        done
+        step profile_default 45 profile_rolling.py --layout serving --attention pallas_layers \
+            --steps 10 --top 20 --results "$out/profiles.md"
+        step profile_A 45 profile_rolling.py --layout serving --attention pallas_layers \
+            --layer-tilings "$tilings_A" --steps 10 --top 20 --results "$out/profiles.md"
+        step goal_A 150 bench_rolling.py --layout serving --attention pallas_layers \
+            --layer-tilings "$tilings_A" --rows rolling_step,encode_context,sync_full_10,first_action_rolling,sync_rolling_10 \
+            --repeats 200 --prefill-repeats 20 --results "$out/goal_A.md"
+        ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
@@ -124,7 +153,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, E, F, G, H or I, got $part" >&2
+        echo "part must be A, B, C, E, F, G, H, I or J, got $part" >&2
         exit 2
         ;;
 esac
