@@ -17,13 +17,13 @@
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -143,6 +143,23 @@ case $part in
             --layer-tilings "$tilings_A" --rows rolling_step,encode_context,sync_full_10,first_action_rolling,sync_rolling_10 \
             --repeats 200 --prefill-repeats 20 --results "$out/goal_A.md"
         ;;
+    K)  # the launch side of the Pallas layers' step (tiling C, the default since J): on the H200
+        # its GPU work was 0.88 ms of a 1.87 ms step. The step under xla and pallas_layers with
+        # command buffers as they are, off, and with every type and graphs of any size; then
+        # the pallas_layers profile with graphs of any size
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        all_types=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,DYNAMIC_SLICE_FUSION
+        step variants 330 rolling_variants.py --rows rolling_step,rolling_step_table \
+            --repeats 300 --timeout 60 --variant xla=serving \
+            --variant pallas_layers=serving/pallas_layers \
+            --variant pallas_layers_no_graphs=serving/pallas_layers:--xla_gpu_enable_command_buffer= \
+            --variant "pallas_layers_graphs=serving/pallas_layers:--xla_gpu_enable_command_buffer=$all_types --xla_gpu_graph_min_graph_size=1" \
+            --variant "xla_graphs=serving:--xla_gpu_enable_command_buffer=$all_types --xla_gpu_graph_min_graph_size=1" \
+            --results "$out/variants.md"
+        XLA_FLAGS="--xla_gpu_enable_command_buffer=$all_types --xla_gpu_graph_min_graph_size=1" \
+            step profile_graphs 45 profile_rolling.py --layout serving --attention pallas_layers \
+            --steps 10 --top 12 --results "$out/profile_graphs.md"
+        ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
@@ -153,7 +170,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, E, F, G, H, I or J, got $part" >&2
+        echo "part must be A, B, C, E, F, G, H, I, J or K, got $part" >&2
         exit 2
         ;;
 esac

@@ -151,12 +151,17 @@ def test_split_k_adds_the_splits_partials_and_leaves_the_counters_zeroed():
         np.testing.assert_array_equal(counters, 0)
 
 
-def test_split_k_needs_counters_and_whole_steps():
+def test_split_k_needs_counters_and_shrinks_to_whole_steps():
     x, modulation, w, _ = operands(10, 160)
     with pytest.raises(ValueError, match=r"norm_plain: split-K \(splits = 2\) needs counters"):
         norm_matmul(x, modulation, w, 0, tiling=Tiling(block_k=16, splits=2), interpret=True)
-    with pytest.raises(ValueError, match="splits = 3 must divide the inner dimension's 4 steps of block_k"):
-        norm_matmul(x, modulation, w, 0, tiling=Tiling(block_k=16, splits=3), counters=split_counters(), interpret=True)
+    # 3 splits of 4 steps shrink to 1: the product runs whole, needing no counters
+    np.testing.assert_array_equal(
+        norm_matmul(x, modulation, w, 0, tiling=Tiling(block_k=16, splits=3), interpret=True),
+        norm_matmul(x, modulation, w, 0, tiling=Tiling(block_k=16), interpret=True),
+    )
+    with pytest.raises(ValueError, match="splits must be at least 1, got 0"):
+        norm_matmul(x, modulation, w, 0, tiling=Tiling(splits=0), interpret=True)
     with pytest.raises(ValueError, match=r"counters must be int32 \[T\] with T >= 5 output tiles, found int32 \(4,\)"):
         norm_matmul(x, modulation, w, 0, tiling=Tiling(block_k=16, splits=2), counters=split_counters(4), interpret=True)
     with pytest.raises(ValueError, match="tiling '32x' is not NxK"):

@@ -32,6 +32,7 @@ bit for bit.
 from __future__ import annotations
 
 import functools
+import math
 import re
 from typing import NamedTuple
 
@@ -79,7 +80,8 @@ class Tiling(NamedTuple):
     half of a column pair), block_k inner elements per pipelined step, Triton's warps and
     pipeline stages per program, and `splits`, the programs that share one output tile's inner
     dimension (split-K, see `_finish`). block_n and block_k shrink to the largest powers of two
-    that divide their dimensions; splits must divide the inner dimension's steps."""
+    that divide their dimensions, splits to its greatest common divisor with the inner
+    dimension's steps (a small model's products run whole)."""
 
     block_n: int = 32
     block_k: int = 256
@@ -107,8 +109,11 @@ class Tiling(NamedTuple):
 
 # Each product's tiling in `gemma.Layers.cached_layer`, by the names of
 # benchmarks/bench_decode_gemms.py (whose --layer-tilings, as the other benchmarks', replaces
-# entries through `parse_layer_tilings`).
-LAYER_TILINGS = {"qkv": Tiling(), "out": Tiling(), "gate_up": Tiling(), "down": Tiling()}
+# entries through `parse_layer_tilings`). The best of five in the step on the H200 (bc48b2e,
+# "tiling C", 0.93x the unsplit step): 80, 64, 128 and 128 programs at pi0.5 size.
+LAYER_TILINGS = {
+    "qkv": Tiling(splits=2), "out": Tiling(splits=2), "gate_up": Tiling(), "down": Tiling(splits=4),
+}
 
 
 def parse_layer_tilings(text: str) -> dict[str, Tiling]:
@@ -339,9 +344,9 @@ def _launch(kernel, operands, out_shape, grid, tiling: Tiling, steps: int, colum
     """Runs `kernel` over grid (row blocks, column blocks) x tiling.splits. Returns the output,
     or (output, counters) where `counters` is given (a split-K product needs it: `columns` is
     then the partials' width, the kernel's weight columns)."""
-    splits = tiling.splits
-    if splits < 1 or steps % splits:
-        raise ValueError(f"{name}: splits = {splits} must divide the inner dimension's {steps} steps of block_k")
+    if tiling.splits < 1:
+        raise ValueError(f"{name}: splits must be at least 1, got {tiling.splits}")
+    splits = math.gcd(tiling.splits, steps)
     kernel = functools.partial(kernel, split=_Split(splits, interpret))
     params = dict(grid=(*grid, splits), compiler_params=tiling.compiler_params(), interpret=interpret, name=name)
     if splits == 1:
