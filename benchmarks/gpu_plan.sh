@@ -148,15 +148,14 @@ case $part in
         # command buffers as they are, off, and with every type and graphs of any size; then
         # the pallas_layers profile with graphs of any size
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        all_types=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,DYNAMIC_SLICE_FUSION
         step variants 330 rolling_variants.py --rows rolling_step,rolling_step_table \
             --repeats 300 --timeout 60 --variant xla=serving \
             --variant pallas_layers=serving/pallas_layers \
             --variant pallas_layers_no_graphs=serving/pallas_layers:--xla_gpu_enable_command_buffer= \
-            --variant "pallas_layers_graphs=serving/pallas_layers:--xla_gpu_enable_command_buffer=$all_types --xla_gpu_graph_min_graph_size=1" \
-            --variant "xla_graphs=serving:--xla_gpu_enable_command_buffer=$all_types --xla_gpu_graph_min_graph_size=1" \
+            --variant "pallas_layers_graphs=serving/pallas_layers:--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,DYNAMIC_SLICE_FUSION --xla_gpu_graph_min_graph_size=1" \
+            --variant "xla_graphs=serving:--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,DYNAMIC_SLICE_FUSION --xla_gpu_graph_min_graph_size=1" \
             --results "$out/variants.md"
-        XLA_FLAGS="--xla_gpu_enable_command_buffer=$all_types --xla_gpu_graph_min_graph_size=1" \
+        XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,DYNAMIC_SLICE_FUSION --xla_gpu_graph_min_graph_size=1" \
             step profile_graphs 45 profile_rolling.py --layout serving --attention pallas_layers \
             --steps 10 --top 12 --results "$out/profile_graphs.md"
         ;;
