@@ -15,9 +15,12 @@ place ([L, ...] and the layer's index, as `decode_attention` reads the cache):
   product).
 
 Each program makes a [16, block_n] tile of the output (two, for the GeGLU's halves and RoPE's
-column pairs) over the whole inner dimension in block_k steps, so no partials leave the chip;
-the norm is recomputed by every program from x (M rows, read from L2). Rows past M are
-masked, never read or written.
+column pairs) over the inner dimension in block_k steps: the whole of it, or with split-K
+(`Tiling.splits`) a share, the tile's last program adding the shares' float32 partials in a
+fixed order (`_finish`). At M = 10 the kernels are bound by latency and by the SMs they
+occupy, not by bandwidth, so split-K pays where a product has few column blocks (the 1,024
+columns of the output and down products). The norm is recomputed by every program from x (M
+rows, read from L2). Rows past M are masked, never read or written.
 
 Weights may be stored in another dtype than the activations: each tile is cast to x's dtype on
 chip, as the einsum path casts its slice. Modulations are one stack per norm [L, M, 3D]
