@@ -19,9 +19,10 @@ tile rows are runs of K contiguous elements, against N in the stored layout). A 
 whose kernel fails to compile is reported as failed, and the others still run. Checked first: each variant's last layer against xla's
 (bf16; the kernels round once, XLA after each op: the largest difference relative to
 max(|xla|, 1)). Timed: the host clock around each call with
-`block_until_ready`, after warm-up; the table gives the median over the 18 layers' call, the
-median per layer, the weights' bytes over that time and the ratio to xla, measured in the same
-run.
+`block_until_ready`, after warm-up (median and P95 of the 18 layers' call), and on a GPU the
+kernels' own time from a profiler trace, per layer; the weights' bytes over that time and the
+ratio to xla, measured in the same run. The host clock carries about 15 us a layer of dispatch
+(H100, fa20800), enough to hide the tilings' differences.
 
   python benchmarks/bench_decode_gemms.py --repeats 300 --results benchmarks/RESULTS.md
 """
@@ -32,11 +33,13 @@ import argparse
 import functools
 import re
 import statistics
+import tempfile
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from bench_decode_attention import timed
+from profile_rolling import gpu_kernel_events
 from report import markdown_table, provenance, publish
 
 from ravel_jax.models.decode_gemms import Rope, Tiling, matmul_residual, norm_matmul, split_counters
@@ -109,6 +112,18 @@ def parse_block(text: str) -> tuple[Tiling, bool]:
         raise SystemExit(f"--blocks: {text!r} is not NxK[t][sS][wW][kP] (e.g. 32x256, 32x256t, 16x512s4k2)") from None
 
 
+def gpu_us_per_call(fn, args, calls: int) -> float | None:
+    """Mean GPU kernel time of one call of fn, microseconds: the durations of the kernels on
+    the GPU's streams in a jax.profiler trace of `calls` calls; None without a GPU."""
+    if jax.default_backend() != "gpu":
+        return None
+    trace_dir = tempfile.mkdtemp()
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        for _ in range(calls):
+            jax.block_until_ready(fn(*args))
+    return sum(e["dur"] for e in gpu_kernel_events(trace_dir)) / calls
+
+
 def every_layer(layer_fn, layers: int):
     """jit of the product for every layer of the stack (one output per layer)."""
     return jax.jit(lambda *args: tuple(layer_fn(*args, layer) for layer in range(layers)))
@@ -158,22 +173,28 @@ def main(argv=None) -> None:
             error = (np.abs(got - expected) / np.maximum(np.abs(expected), 1)).max()
             if error > TOLERANCE:
                 raise SystemExit(f"{product} {name}: the last layer is {error:.3g} from xla's (tolerance {TOLERANCE})")
-            times = timed(every_layer(layer_fn, args.layers), operands, args.repeats)
+            fn = every_layer(layer_fn, args.layers)
+            times = timed(fn, operands, args.repeats)
             median, p95 = statistics.median(times), float(np.percentile(times, 95))
-            base = median if base is None else base
-            per_layer = median / args.layers
+            gpu = gpu_us_per_call(fn, operands, min(args.repeats, 50))
+            # The GPU's kernel time where there is one (host time carries ~15 us a layer of dispatch).
+            per_layer = (median if gpu is None else gpu) / args.layers
+            base = per_layer if base is None else base
             print(f"{product} {name}: median {median:.1f} us, per layer {per_layer:.2f} us", flush=True)
             rows.append([
-                product, name, f"{median:.1f}", f"{p95:.1f}", f"{per_layer:.2f}",
-                f"{weight_bytes / per_layer / 1e3:.0f}", f"{median / base:.3f}", f"{error:.1e}",
+                product, name, f"{median:.1f}", f"{p95:.1f}", "" if gpu is None else f"{gpu / args.layers:.2f}",
+                f"{weight_bytes / per_layer / 1e3:.0f}", f"{per_layer / base:.3f}", f"{error:.1e}",
             ])
     publish(
         f"Cached-call matrix products of the action expert, {args.layers} layers, pi0.5 size, bf16"
         + (" (Pallas interpreter)" if args.interpret else ""),
         f"{provenance()}; {ROWS} rows (batch 1 x 10 tokens); {args.repeats} calls per variant, "
-        f"after {min(5, args.repeats)} of warm-up. GB/s: one layer's weights over the median per layer.",
+        f"after {min(5, args.repeats)} of warm-up, by the host clock (median, P95: the 18 layers' "
+        "call); GPU us per layer: the kernels' time on the GPU's streams in a profiler trace of "
+        "up to 50 calls. GB/s and the ratio: of the GPU time per layer (without a GPU, of the host "
+        "median's).",
         markdown_table(
-            ["product", "variant", "median us:", "P95 us:", "per layer us:", "GB/s:", "ratio to xla:",
+            ["product", "variant", "median us:", "P95 us:", "GPU us per layer:", "GB/s:", "ratio to xla:",
              "max rel diff:"],
             rows,
         ),
