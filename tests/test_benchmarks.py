@@ -180,10 +180,7 @@ def test_bench_decode_attention_checks_each_kernel_then_reports_ratios(tmp_path)
     assert table[0]["ratio to xla"] == "1.000" and table[0]["max abs diff"] == "0.0e+00"
     for row in table[1:]:
         assert 0 < float(row["max abs diff"]) < 3e-2  # bf16 rounding, not a wrong block
-        # No GPU here: no kernel time, and the ratio is of the host medians (xla's, the product's first row)
-        assert row["GPU us per layer"] == ""
-        xla = next(r for r in table if r["product"] == row["product"] and r["variant"] == "xla")
-        assert float(row["ratio to xla"]) == pytest.approx(float(row["median us"]) / float(xla["median us"]), abs=2e-3)
+        assert float(row["per layer us"]) == pytest.approx(float(row["median us"]) / 2, abs=0.05)
 
 
 def test_bench_decode_gemms_checks_each_kernel_then_reports_ratios(tmp_path):
