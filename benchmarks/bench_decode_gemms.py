@@ -13,12 +13,12 @@ step does:
 `xla` is the model's einsum path (the adaRMS norm, the product and the gated residual as jnp
 ops, which XLA compiles to a GEMM and fusions); `pallas_NxK` the kernel with N output columns
 and K inner elements per program step (`sS`, `wW`, `kP` suffixes: S pipeline stages, W
-warps, P programs splitting the inner dimension, `decode_gemms.Tiling`),
-`pallas_NxKt` the same on the weights stored transposed ([L, columns, inner]: each program's
-tile rows are runs of K contiguous elements, against N in the stored layout). A variant
-whose kernel fails to compile is reported as failed, and the others still run. Checked first: each variant's last layer against xla's
-(bf16; the kernels round once, XLA after each op: the largest difference relative to
-max(|xla|, 1)). Timed: the host clock around each call with
+warps, P programs splitting the inner dimension, `decode_gemms.Tiling`), `pallas_NxKt` the
+same on the weights stored transposed ([L, columns, inner]: each program's tile rows are runs
+of K contiguous elements, against N in the stored layout). A variant whose kernel fails to
+compile is reported as failed, and the others still run. Checked first: each variant's last
+layer against xla's (bf16; the kernels round once, XLA after each op: the largest difference
+relative to max(|xla|, 1)). Timed: the host clock around each call with
 `block_until_ready`, after warm-up (median and P95 of the 18 layers' call), and on a GPU the
 kernels' own time from a profiler trace, per layer; the weights' bytes over that time and the
 ratio to xla, measured in the same run. The host clock carries about 15 us a layer of dispatch

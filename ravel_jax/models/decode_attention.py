@@ -18,8 +18,8 @@ masked keys. At pi0.5 size that is
 in 5 programs and made the rolling step 1.27x slower (H200, 31e6ced). Each program writes its
 block's unnormalised output and its row maxima and sums; the join (one program per row block
 and 32 head-dim columns, loading every block's partials at once: a loop over the 17 blocks took
-14 us a layer on the H100, fa20800) rescales them to the rows' global maximum (a block whose keys are all masked gets weight
-exp(MASK_VALUE - max) = 0) and writes the output.
+14 us a layer on the H100, fa20800) rescales them to the rows' global maximum (a block whose
+keys are all masked gets weight exp(MASK_VALUE - max) = 0) and writes the output.
 
 Numerics: logits and softmax in float32, as openpi; the unnormalised probabilities are rounded
 to the value dtype for the PV product (openpi rounds the normalised ones), so outputs agree

@@ -166,12 +166,13 @@ def _steps(split: _Split, steps: int):
     return (pl.program_id(2) * share if split.splits > 1 else 0), share
 
 
-def _finish(split: _Split, row0, tile, acc, starts, epilogue) -> None:
+def _finish(split: _Split, acc, starts, epilogue) -> None:
     """Hands the tile's sums to `epilogue` (which stores them): this program's `acc` (one
     [16, block_n] per column start in `starts`) when it made the whole inner dimension; with
-    split-K, every program stores its partial sums and takes a ticket from the tile's counter,
-    and the last to arrive adds the S partials in the order of their splits (so the sum does
-    not depend on which program came last), runs the epilogue and takes the S tickets back (the counter is 0 again).
+    split-K, every program stores its partial sums and takes a ticket from the counter of its
+    tile (row block program_id(0), column block program_id(1)), and the last to arrive adds
+    the S partials in the order of their splits (so the sum does not depend on which program
+    came last), runs the epilogue and takes the S tickets back (the counter is 0 again).
 
     The partials reach the last program through L2: each program's stores, then a barrier of
     its threads, then its counter increment (an acquire-release atomic at GPU scope); the last
@@ -182,7 +183,8 @@ def _finish(split: _Split, row0, tile, acc, starts, epilogue) -> None:
     if split.splits == 1:
         epilogue(acc)
         return
-    rows = pl.ds(row0, ROWS)
+    rows = pl.ds(pl.program_id(0) * ROWS, ROWS)
+    tile = pl.program_id(0) * pl.num_programs(1) + pl.program_id(1)
     block_n = acc[0].shape[1]
     for a, first in zip(acc, starts):
         split.partial_ref[pl.program_id(2), rows, pl.ds(first, block_n)] = a
@@ -218,8 +220,8 @@ def _norm_matmul_kernel(
     """One program: rows [16 i, 16 i + 16) by output column block j.
 
     layer_ref [1] int32; x_ref [M, D]; mod_ref [L, M, 3D]; w_ref [L, D, C] (transposed:
-    [L, C, D]); with RoPE a
-    positions_ref [M] int32; out_ref [M, N]; with split-K, `_Split`'s refs around out_ref.
+    [L, C, D]); with RoPE a positions_ref [M] int32; out_ref [M, N]; with split-K, `_Split`'s
+    refs around out_ref.
     Columns made per program, by `epilogue`:
       "plain": [block_n j, block_n j + block_n) of C = N;
       "geglu": block j of the gate half and of the up half of C = 2N, out = gelu(gate) * up;
@@ -229,7 +231,6 @@ def _norm_matmul_kernel(
     split, refs = _split_refs(split, refs)
     *positions_ref, out_ref = refs
     row0, j = pl.program_id(0) * ROWS, pl.program_id(1)
-    tile = pl.program_id(0) * pl.num_programs(1) + j
     layer = layer_ref[0]
     m, width = x_ref.shape
     steps = width // block_k
@@ -283,7 +284,7 @@ def _norm_matmul_kernel(
             pl.when((head >= rope.q_heads) & (head < rope.q_heads + rope.k_heads))(lambda: store(*rotated))
             pl.when(head >= rope.q_heads + rope.k_heads)(lambda: store(*acc))
 
-    _finish(split, row0, tile, acc, starts, finish)
+    _finish(split, acc, starts, finish)
 
 
 def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, block_n, block_k, transposed, split):
@@ -295,7 +296,6 @@ def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, bloc
     """
     split, (out_ref,) = _split_refs(split, refs)
     row0, j = pl.program_id(0) * ROWS, pl.program_id(1)
-    tile = pl.program_id(0) * pl.num_programs(1) + j
     layer = layer_ref[0]
     m, inner = h_ref.shape
     width = x_ref.shape[1]
@@ -313,7 +313,7 @@ def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, bloc
         gate = _tile(mod_ref, row0, m, 2 * width + columns, block_n, layer=layer)
         _store_tile(out_ref, row0, m, columns, _tile(x_ref, row0, m, columns, block_n) + gate * acc[0])
 
-    _finish(split, row0, tile, (acc,), (columns,), finish)
+    _finish(split, (acc,), (columns,), finish)
 
 
 def _check(name: str, x: Array, modulation: Array, w: Array, inner: int, width: int, transposed: bool) -> int:
