@@ -20,7 +20,7 @@ column pairs) over the inner dimension in block_k steps: the whole of it, or wit
 fixed order (`_finish`). At M = 10 the kernels are bound by latency and by the SMs they
 occupy, not by bandwidth, so split-K pays where a product has few column blocks (the 1,024
 columns of the output and down products). The norm is recomputed by every program from x (M
-rows, read from L2). Rows past M are masked, never read or written.
+rows, read from L2), its blocks loaded together. Rows past M are masked, never read or written.
 
 Weights may be stored in another dtype than the activations: each tile is cast to x's dtype on
 chip, as the einsum path casts its slice. Modulations are one stack per norm [L, M, 3D]
@@ -64,13 +64,14 @@ def _block(size: int, limit: int, what: str) -> int:
     return block
 
 
-def _tile(ref, row0, m: int, start, size: int, *, layer=None) -> Array:
+def _tile(ref, row0, m: int, start, size: int, *, layer=None, dtype=jnp.float32) -> Array:
     """Rows [row0, row0 + 16) of ref[:, start:start + size] (ref [M, C]; or [L, M, C], of
-    `layer`) in float32; rows >= m read as 0."""
+    `layer`) in `dtype` (None: ref's); rows >= m read as 0."""
     valid = (row0 + jnp.arange(ROWS) < m)[:, None]
     index = (pl.ds(row0, ROWS), pl.ds(start, size))
     block = ref.at[index] if layer is None else ref.at[(layer, *index)]
-    return plgpu.load(block, mask=valid, other=0).astype(jnp.float32)
+    tile = plgpu.load(block, mask=valid, other=0)
+    return tile if dtype is None else tile.astype(dtype)
 
 
 def _store_tile(ref, row0, m: int, start, value: Array) -> None:
@@ -235,10 +236,10 @@ def _norm_matmul_kernel(
     m, width = x_ref.shape
     steps = width // block_k
     first_step, share = _steps(split, steps)
-    squares = jax.lax.fori_loop(
-        0, steps, lambda s, acc: acc + jnp.sum(jnp.square(_tile(x_ref, row0, m, s * block_k, block_k)), axis=1),
-        jnp.zeros((ROWS,), jnp.float32),
-    )
+    # The row's squares from all of x's blocks, loaded together (as stored) before any is
+    # squared: a loop over them waited on each load in turn, four round trips to L2 at pi0.5.
+    blocks = [_tile(x_ref, row0, m, s * block_k, block_k, dtype=None) for s in range(steps)]
+    squares = functools.reduce(jnp.add, (jnp.sum(jnp.square(x.astype(jnp.float32)), axis=1) for x in blocks))
     inverse_rms = jax.lax.rsqrt(squares / width + RMS_EPS)[:, None]
     if epilogue == "plain":
         starts = (j * block_n,)
@@ -248,6 +249,9 @@ def _norm_matmul_kernel(
         half = rope.head_dim // 2
         head, within = j // (half // block_n), (j % (half // block_n)) * block_n
         starts = (head * rope.head_dim + within, head * rope.head_dim + within + half)
+        valid = row0 + jnp.arange(ROWS) < m
+        # Loaded before the products, so that the epilogue does not wait on it.
+        positions = plgpu.load(positions_ref[0].at[pl.ds(row0, ROWS)], mask=valid, other=0)
 
     def step(s, acc):
         start = (first_step + s) * block_k
@@ -269,8 +273,6 @@ def _norm_matmul_kernel(
         elif epilogue == "geglu":
             _store_tile(out_ref, row0, m, starts[0], jax.nn.gelu(acc[0], approximate=True) * acc[1])
         else:
-            valid = row0 + jnp.arange(ROWS) < m
-            positions = plgpu.load(positions_ref[0].at[pl.ds(row0, ROWS)], mask=valid, other=0)
             exponents = (2.0 / rope.head_dim) * (within + jnp.arange(block_n)).astype(jnp.float32)
             radians = positions.astype(jnp.float32)[:, None] / jnp.power(ROPE_MAX_WAVELENGTH, exponents)[None, :]
             sin, cos = jnp.sin(radians), jnp.cos(radians)
@@ -301,17 +303,20 @@ def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, bloc
     width = x_ref.shape[1]
     first_step, share = _steps(split, inner // block_k)
 
+    columns = j * block_n
+    # The epilogue's operands, loaded before the products so that it does not wait on them.
+    gate = _tile(mod_ref, row0, m, 2 * width + columns, block_n, layer=layer)
+    residual = _tile(x_ref, row0, m, columns, block_n)
+
     def step(s, acc):
         start = (first_step + s) * block_k
         h = _tile(h_ref, row0, m, start, block_k).astype(x_ref.dtype)
-        return acc + _weight_product(h, w_ref, layer, pl.ds(start, block_k), pl.ds(j * block_n, block_n), transposed)
+        return acc + _weight_product(h, w_ref, layer, pl.ds(start, block_k), pl.ds(columns, block_n), transposed)
 
     acc = jax.lax.fori_loop(0, share, step, jnp.zeros((ROWS, block_n), jnp.float32))
-    columns = j * block_n
 
     def finish(acc):
-        gate = _tile(mod_ref, row0, m, 2 * width + columns, block_n, layer=layer)
-        _store_tile(out_ref, row0, m, columns, _tile(x_ref, row0, m, columns, block_n) + gate * acc[0])
+        _store_tile(out_ref, row0, m, columns, residual + gate * acc[0])
 
     _finish(split, (acc,), (columns,), finish)
 
