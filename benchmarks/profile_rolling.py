@@ -2,9 +2,12 @@
 
 Runs `rolling_step` (or, with --function encode_context, the VLM prefill) at pi0.5 size as
 benchmarks/bench_rolling.py builds it, under `jax.profiler.trace`, reads the Perfetto JSON it
-writes, and prints per call: wall time, GPU busy time (the union of kernel intervals), the host's
-dispatch time, the number of kernels, and the kernels that take the most time. Busy time well
-below wall time means launch gaps (host-bound); many kernels with small durations mean
+writes, and prints per call: wall time and the host's dispatch time (with the profiler and
+without it, which slows the host), GPU busy time (the union of kernel intervals) and span, the
+number of kernels, the kernels that take the most time, the GPU's idle gaps by the kernel they
+precede, and the host's events that take the most time. Busy time well below wall time means
+launch gaps: the host events say where the host's share goes, the idle gaps within the span
+which kernel boundaries cost the GPU. Many kernels with small durations mean
 launch-latency-bound; a few long GEMMs mean bandwidth-bound.
 """
 
@@ -32,17 +35,25 @@ from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.rolling import RollingConfig, RollingPolicy, temporal_offset
 
 
-def gpu_kernel_events(trace_dir: str) -> list[dict]:
-    """Complete events on GPU stream threads of the Perfetto trace under `trace_dir`."""
+def trace_events(trace_dir: str) -> list[dict]:
+    """Every event of the Perfetto JSON trace under `trace_dir`."""
     (path,) = glob.glob(f"{trace_dir}/**/perfetto_trace.json.gz", recursive=True)
     with gzip.open(path) as f:
         trace = json.load(f)
-    events = trace["traceEvents"] if isinstance(trace, dict) else trace
-    gpu_pids = {
+    return trace["traceEvents"] if isinstance(trace, dict) else trace
+
+
+def _gpu_pids(events: list[dict]) -> set:
+    return {
         e["pid"]
         for e in events
         if e.get("ph") == "M" and e.get("name") == "process_name" and "GPU" in e["args"]["name"]
     }
+
+
+def kernel_events(events: list[dict]) -> list[dict]:
+    """The complete events on GPU stream threads among a trace's `events`."""
+    gpu_pids = _gpu_pids(events)
     stream_tids = {
         (e["pid"], e["tid"])
         for e in events
@@ -52,6 +63,28 @@ def gpu_kernel_events(trace_dir: str) -> list[dict]:
         and "Stream" in e["args"]["name"]
     }
     return [e for e in events if e.get("ph") == "X" and (e["pid"], e["tid"]) in stream_tids]
+
+
+def gpu_kernel_events(trace_dir: str) -> list[dict]:
+    """Complete events on GPU stream threads of the Perfetto trace under `trace_dir`."""
+    return kernel_events(trace_events(trace_dir))
+
+
+def host_events(events: list[dict]) -> list[dict]:
+    """The complete events of the host's threads among a trace's `events` (the runtime's own,
+    such as PjitFunction or ExecutePrepare; not the Python tracer's frames, whose names start
+    with '$')."""
+    gpu_pids = _gpu_pids(events)
+    return [e for e in events if e.get("ph") == "X" and e["pid"] not in gpu_pids and not e["name"].startswith("$")]
+
+
+def per_name(events: list[dict]) -> list[tuple[str, int, float]]:
+    """(name, count, total us) over `events`, the longest first."""
+    totals = collections.defaultdict(lambda: [0, 0.0])
+    for e in events:
+        totals[e["name"]][0] += 1
+        totals[e["name"]][1] += e["dur"]
+    return sorted(((name, count, dur) for name, (count, dur) in totals.items()), key=lambda row: -row[2])
 
 
 def busy_time_us(events: list[dict]) -> float:
@@ -67,6 +100,25 @@ def busy_time_us(events: list[dict]) -> float:
     return total
 
 
+def kernel_gaps(events: list[dict], calls: int) -> tuple[float, list[tuple[str, int, float]]]:
+    """(the GPU's span per call in us, first kernel's start to last kernel's end; the idle
+    gaps before each kernel within a call as `per_name` rows, each gap under the name of the
+    kernel it came before). The events are cut into `calls` runs of equal length, in time."""
+    ordered = sorted(events, key=lambda e: e["ts"])
+    per_call = len(ordered) // calls if calls and len(ordered) % calls == 0 else 0
+    if not per_call:
+        raise ValueError(f"{len(ordered)} kernel events do not split into {calls} calls of equal length")
+    span, gaps = 0.0, []
+    for c in range(calls):
+        run = ordered[c * per_call : (c + 1) * per_call]
+        end = run[0]["ts"] + run[0]["dur"]
+        span += max(e["ts"] + e["dur"] for e in run) - run[0]["ts"]
+        for e in run[1:]:
+            gaps.append({"name": e["name"], "dur": max(e["ts"] - end, 0.0)})
+            end = max(end, e["ts"] + e["dur"])
+    return span / calls, per_name(gaps)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20)
@@ -75,6 +127,11 @@ def main(argv=None) -> None:
     parser.add_argument("--function", choices=["rolling_step", "encode_context"], default="rolling_step")
     parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla")
     add_layer_tilings_argument(parser)
+    parser.add_argument(
+        "--drop-outputs", action="store_true",
+        help="free each call's outputs before the next call (as a control loop that has copied its "
+        "actions out), instead of holding them through it",
+    )
     parser.add_argument("--hlo", help="file to write the compiled function's optimised HLO to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--results", help="Markdown file to append the tables to")
@@ -108,40 +165,65 @@ def main(argv=None) -> None:
         with open(args.hlo, "w") as f:
             f.write(fn.lower(*fn_args()).compile().as_text())
 
-    trace_dir = tempfile.mkdtemp()
-    walls, dispatches = [], []
-    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
-        for _ in range(args.steps):
+    def timed_calls() -> tuple[float, float, object]:
+        """Medians (ms) of the wall time and the host dispatch of `args.steps` calls, and the
+        last call's result."""
+        walls, dispatches = [], []
+        for i in range(args.steps):
             start = time.perf_counter()
             out = call()
             dispatches.append((time.perf_counter() - start) * 1e3)
             jax.block_until_ready(out)
             walls.append((time.perf_counter() - start) * 1e3)
-    events = gpu_kernel_events(trace_dir)
-    by_name = collections.defaultdict(lambda: [0, 0.0])
-    for e in events:
-        by_name[e["name"]][0] += 1
-        by_name[e["name"]][1] += e["dur"]
+            if args.drop_outputs and i < args.steps - 1:
+                for leaf in jax.tree.leaves(out):
+                    leaf.delete()
+        return statistics.median(walls), statistics.median(dispatches), out
+
+    bare_wall, bare_dispatch, _ = timed_calls()
+    trace_dir = tempfile.mkdtemp()
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        wall, dispatch, out = timed_calls()
+    # The same calls from the same seeds give the same result under any flags that leave the
+    # computation as it is (the kernels add in a fixed order): a check on flag variants.
+    checksum = sum(float(jnp.sum(jnp.abs(leaf.astype(jnp.float32)))) for leaf in jax.tree.leaves(out))
+    trace = trace_events(trace_dir)
+    events = kernel_events(trace)
     steps = args.steps
-    top = sorted(by_name.items(), key=lambda kv: -kv[1][1])[: args.top]
+    top = per_name(events)[: args.top]
+    host_top = per_name(host_events(trace))[: args.top]
+    span, gaps = kernel_gaps(events, steps) if events else (0.0, [])
     publish(
         f"{args.function} profile, {size_label(args.small)} ({args.layout} layout, {args.attention} attention"
         + (f", {tilings_label})" if tilings_label else ")"),
-        f"{provenance()}; {steps} calls under jax.profiler.trace.",
+        f"{provenance()}; {steps} calls under jax.profiler.trace"
+        + ("; each call's outputs freed before the next." if args.drop_outputs else "; each call's outputs held through the next."),
         [
             markdown_table(
                 ["per call", "value:"],
                 [
-                    ["wall ms (median)", f"{statistics.median(walls):.3f}"],
-                    ["host dispatch ms (median; the call's return, before the result)", f"{statistics.median(dispatches):.3f}"],
+                    ["wall ms (median)", f"{wall:.3f}"],
+                    ["host dispatch ms (median; the call's return, before the result)", f"{dispatch:.3f}"],
+                    ["wall ms without the profiler (median)", f"{bare_wall:.3f}"],
+                    ["host dispatch ms without the profiler (median)", f"{bare_dispatch:.3f}"],
+                    ["sum of the last call's absolute outputs", f"{checksum:.6e}"],
                     ["GPU busy ms", f"{busy_time_us(events) / steps / 1e3:.3f}"],
+                    ["GPU span ms (first kernel's start to last kernel's end)", f"{span / 1e3:.3f}"],
+                    ["GPU idle ms within the span", f"{sum(dur for _, _, dur in gaps) / steps / 1e3:.3f}"],
                     ["kernels", f"{len(events) / steps:.0f}"],
                     ["mean kernel us", f"{sum(e['dur'] for e in events) / max(len(events), 1):.2f}"],
                 ],
             ),
-            markdown_table(
-                ["kernel", "per call:", "us per call:"],
-                [[name[:80], f"{count / steps:.1f}", f"{dur / steps:.1f}"] for name, (count, dur) in top],
+            *(
+                markdown_table(
+                    [what, "per call:", "us per call:"],
+                    [[name[:80], f"{count / steps:.1f}", f"{dur / steps:.1f}"] for name, count, dur in rows],
+                )
+                for what, rows in [
+                    ("kernel", top),
+                    ("GPU idle before kernel", gaps[: args.top]),
+                    ("host event (nested events each count in full)", host_top),
+                ]
             ),
         ],
         args.results,

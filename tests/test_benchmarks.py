@@ -165,8 +165,29 @@ def test_rolling_variants_and_profile_report_their_tables(tmp_path):
     assert float(summary[1]["ratio to base"]) > 0
 
     run_script("profile_rolling.py", "--small", "--layout", "serving", "--steps", "2", "--results", str(results))
-    overview, _kernels = tables(results.read_text())[-2:]
-    assert float(next(row["value"] for row in overview if row["per call"] == "wall ms (median)")) > 0
+    overview, _kernels, _gaps, host = tables(results.read_text())[-4:]
+    values = {row["per call"]: float(row["value"]) for row in overview}
+    assert values["wall ms (median)"] > 0 and values["wall ms without the profiler (median)"] > 0
+    # the jitted step is among the host's events, and no Python frame is
+    names = [row["host event (nested events each count in full)"] for row in host]
+    assert "PjitFunction(rolling_step)" in names and not any(name.startswith("$") for name in names)
+
+
+def test_profile_kernel_gaps_charge_each_idle_gap_to_the_kernel_after_it():
+    from profile_rolling import kernel_gaps
+
+    def call(t0):  # kernels a [0, 10), b [12, 20), c [25, 26), a [26, 30) after t0
+        return [
+            {"name": "a", "ts": t0, "dur": 10.0}, {"name": "b", "ts": t0 + 12, "dur": 8.0},
+            {"name": "c", "ts": t0 + 25, "dur": 1.0}, {"name": "a", "ts": t0 + 26, "dur": 4.0},
+        ]
+
+    # two calls 1000 us apart: the gap between them is no kernel's
+    span, gaps = kernel_gaps(call(1000.0) + call(0.0), 2)
+    assert span == 30.0
+    assert gaps == [("c", 2, 10.0), ("b", 2, 4.0), ("a", 2, 0.0)]
+    with pytest.raises(ValueError, match="7 kernel events do not split into 2 calls"):
+        kernel_gaps(call(0.0) + call(100.0)[:3], 2)
 
 
 def test_bench_decode_attention_checks_each_kernel_then_reports_ratios(tmp_path):
