@@ -354,6 +354,12 @@ class RollingPolicy:
     weights, with the offset as whole control steps p [B] int32 (delta = p / K + delta0), or
     None for a model without offset conditioning. The two chunks are plain methods over two
     jitted functions each, so the prefill is compiled once, with its own options.
+
+    On a GPU the step runs as one CUDA graph, which XLA records again whenever a buffer it uses
+    has moved since the last call. Free the last step's actions (copy them to the host, drop
+    the array) before the next step, as `ravel_jax.runtime.action_loop` does: a held array
+    makes the next call's actions land elsewhere, and the re-recording cost 0.12 ms a step on
+    an H100 (benchmarks/RESULTS.md, part O).
     """
 
     def __init__(
