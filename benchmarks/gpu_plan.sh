@@ -12,18 +12,24 @@
 # xla attention, the layers' products alone over tilings, and the Pallas layers' profile
 # (about 450 s). Part I, after H: the goal rows under pallas_layers, with xla's as the
 # baseline (about 550 s). Part J: split-K tilings of the Pallas layers in the step, their
-# profiles and the goal rows under one (about 500 s).
+# profiles and the goal rows under one (about 500 s). Part L: the normed products without their
+# serial norm prologue against a baseline tree, two tilings, the profile with its host events
+# and the goal rows under pallas_layers (about 560 s). Part M: the normed products' prologue
+# loads issued together, against the baseline tree, with both profiles (about 300 s). Part N:
+# command buffers that XLA does not re-record every call (about 330 s). Part O: the same with
+# each call's outputs freed before the next, after the step under xla and pallas_layers (about
+# 300 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -159,6 +165,93 @@ case $part in
             step profile_graphs 45 profile_rolling.py --layout serving --attention pallas_layers \
             --steps 10 --top 12 --results "$out/profile_graphs.md"
         ;;
+    L)  # the normed products accumulate x (1 + scale) @ W, shift @ W and the squares in their
+        # main loop (no serial norm prologue), the residual products load their epilogue's
+        # operands first: the step against the baseline tree .bench_src/base (as part F; its
+        # commit in RAVEL_BASE_COMMIT) and xla, each in its own process; then two tilings the
+        # prologue's removal may change (GeGLU split, q/k/v unsplit), the profile with the
+        # host's events, and the goal rows
+        : "${RAVEL_BASE_COMMIT:?set it to the commit of the baseline tree}"
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        (cd ../.bench_src/base/benchmarks && PYTHONPATH=$PWD/..:$PWD RAVEL_COMMIT=$RAVEL_BASE_COMMIT \
+            step base 120 bench_rolling.py --layout serving --attention pallas_layers \
+            --rows rolling_step,rolling_step_table --repeats 300 --label "baseline tree" \
+            --results "$out/steps.md"
+        )
+        step pallas_layers 70 bench_rolling.py --layout serving --attention pallas_layers \
+            --rows rolling_step,rolling_step_table --repeats 300 --results "$out/steps.md"
+        step xla 70 bench_rolling.py --layout serving --rows rolling_step,rolling_step_table \
+            --repeats 300 --results "$out/steps.md"
+        tilings_F=qkv=32x256k2,out=32x256k2,gate_up=32x256k2,down=32x256k4  # 80 64 256 128
+        tilings_G=qkv=32x256,out=32x256k2,gate_up=32x256,down=32x256k4  # 40 64 128 128
+        for t in F G; do
+            tilings=tilings_$t
+            step "tilings_$t" 55 bench_rolling.py --layout serving --attention pallas_layers \
+                --layer-tilings "${!tilings}" --rows rolling_step,rolling_step_table --repeats 300 \
+                --label "tiling $t" --results "$out/steps.md"
+        done
+        step profile 50 profile_rolling.py --layout serving --attention pallas_layers \
+            --steps 20 --top 20 --results "$out/profile.md"
+        step goal 140 bench_rolling.py --layout serving --attention pallas_layers \
+            --rows rolling_step,encode_context,sync_full_10,first_action_rolling,sync_rolling_10 \
+            --repeats 200 --prefill-repeats 20 --results "$out/goal.md"
+        ;;
+    M)  # after L, whose main-loop norm made the step 1.12x slower than its baseline: the
+        # baseline's norm with its prologue's loads issued together, the residual products'
+        # epilogue operands loaded first. The step against the baseline tree .bench_src/base
+        # (its commit in RAVEL_BASE_COMMIT), then both profiles (the baseline's with this tree's
+        # profile_rolling.py), each in its own process
+        : "${RAVEL_BASE_COMMIT:?set it to the commit of the baseline tree}"
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        base=$(realpath ../.bench_src/base)
+        PYTHONPATH=$base:$PWD RAVEL_COMMIT=$RAVEL_BASE_COMMIT step base 120 bench_rolling.py \
+            --layout serving --attention pallas_layers --rows rolling_step,rolling_step_table \
+            --repeats 300 --label "baseline tree" --results "$out/steps.md"
+        step pallas_layers 80 bench_rolling.py --layout serving --attention pallas_layers \
+            --rows rolling_step,rolling_step_table --repeats 300 --results "$out/steps.md"
+        PYTHONPATH=$base:$PWD RAVEL_COMMIT=$RAVEL_BASE_COMMIT step profile_base 50 profile_rolling.py \
+            --layout serving --attention pallas_layers --steps 20 --top 16 --results "$out/profiles.md"
+        step profile 50 profile_rolling.py --layout serving --attention pallas_layers \
+            --steps 20 --top 16 --results "$out/profiles.md"
+        ;;
+    N)  # after M: the GPU ran the step's 139 kernels without a gap (5 us idle in a 0.83 ms
+        # span) but started 0.3 ms after the call, the host re-recording the command buffer
+        # (command_buffer::update) and re-uploading it (cuGraphLaunch) every call, since some
+        # buffer's address changed. XLA's VA remapping keeps the addresses the graph holds:
+        # the step under both update modes that use it, each in its own process, then the
+        # profiles with and without, whose output sums must agree
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step variants 250 rolling_variants.py --rows rolling_step,rolling_step_table \
+            --repeats 300 --timeout 60 --variant pallas_layers=serving/pallas_layers \
+            --variant skip_temp=serving/pallas_layers:--xla_gpu_command_buffer_update_mode=SKIP_TEMP \
+            --variant skip_profiled=serving/pallas_layers:--xla_gpu_command_buffer_update_mode=SKIP_PROFILED \
+            --variant xla_skip_profiled=serving:--xla_gpu_command_buffer_update_mode=SKIP_PROFILED \
+            --results "$out/variants.md"
+        step profile 40 profile_rolling.py --layout serving --attention pallas_layers \
+            --steps 20 --top 12 --results "$out/profiles.md"
+        XLA_FLAGS=--xla_gpu_command_buffer_update_mode=SKIP_PROFILED step profile_skip_profiled 40 \
+            profile_rolling.py --layout serving --attention pallas_layers --steps 20 --top 12 \
+            --results "$out/profiles.md"
+        ;;
+    O)  # after N, where VA remapping left command_buffer::update in every call and made the
+        # step 1.07-1.10x slower: is it the outputs that move? Their buffer is allocated while
+        # the last call's is still held, so its address alternates. The profile with each
+        # call's outputs freed before the next, with and without SKIP_TEMP (the temp buffer's
+        # address kept), then as before, held; first the step under pallas_layers and xla, each
+        # in its own process (pallas_layers first: on a fresh machine xla's first process
+        # overran 60 s with its cold compiles)
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step variants 150 rolling_variants.py --rows rolling_step,rolling_step_table \
+            --repeats 300 --timeout 70 --variant pallas_layers=serving/pallas_layers \
+            --variant xla=serving --results "$out/variants.md"
+        step profile_drop 40 profile_rolling.py --layout serving --attention pallas_layers \
+            --steps 20 --top 12 --drop-outputs --results "$out/profiles.md"
+        XLA_FLAGS=--xla_gpu_command_buffer_update_mode=SKIP_TEMP step profile_drop_skip_temp 40 \
+            profile_rolling.py --layout serving --attention pallas_layers --steps 20 --top 12 \
+            --drop-outputs --results "$out/profiles.md"
+        step profile_hold 40 profile_rolling.py --layout serving --attention pallas_layers \
+            --steps 20 --top 12 --results "$out/profiles.md"
+        ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
@@ -169,7 +262,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, E, F, G, H, I, J or K, got $part" >&2
+        echo "part must be A, B, C, E, F, G, H, I, J, K, L, M, N or O, got $part" >&2
         exit 2
         ;;
 esac
