@@ -19,7 +19,7 @@
 # command buffers that XLA does not re-record every call (about 330 s). Part O: the same with
 # each call's outputs freed before the next, after the step under xla and pallas_layers (about
 # 300 s). Part P: the step with programmatic dependent launch (on by default in jax 0.11.2) off,
-# which kernels' PTX waits on the grid before them, and two more tilings (about 520 s).
+# which kernels' PTX waits on the grid before them, and a tiling with more splits (about 330 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each writes its log and table under OUT_DIR.
@@ -256,16 +256,14 @@ case $part in
     P)  # after O: jax 0.11.2 turns PDL on by default (xla_gpu_enable_pdl, _launch), which
         # lets a kernel start while the one before it finishes where the kernel waits on the
         # grid before it (griddepcontrol.wait) before reading what that grid wrote. Does XLA
-        # launch the Pallas kernels so? The step with PDL on and off under both attentions, each
-        # in its own process; the profiles with outputs freed, whose sums must agree; the
-        # compiled step's PTX, each kernel's waits and triggers; then two tilings with more
-        # programs per product than LAYER_TILINGS (split-K doubled; blocks of 16 columns)
+        # launch the Pallas kernels so? The step under pallas_layers with PDL on and off, each in
+        # its own process; the profiles with outputs freed, whose sums must agree; the compiled
+        # step's PTX, each kernel's waits and triggers; then a tiling with twice LAYER_TILINGS'
+        # splits
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step variants 290 rolling_variants.py --rows rolling_step,rolling_step_table \
+        step variants 150 rolling_variants.py --rows rolling_step,rolling_step_table \
             --repeats 300 --timeout 70 --variant pallas_layers=serving/pallas_layers \
             --variant "pallas_layers_pdl_off=serving/pallas_layers:--xla_gpu_enable_pdl=false --xla_gpu_enable_pdl_launch=false" \
-            --variant xla=serving \
-            --variant "xla_pdl_off=serving:--xla_gpu_enable_pdl=false --xla_gpu_enable_pdl_launch=false" \
             --results "$out/variants.md"
         step profile 40 profile_rolling.py --layout serving --attention pallas_layers \
             --steps 20 --top 12 --drop-outputs --results "$out/profiles.md"
@@ -279,14 +277,10 @@ case $part in
         # each kernel of the PTX: name, griddepcontrol.wait count, launch_dependents count
         ptx_pdl='/\.entry/ {for (i = 1; i < NF; i++) if ($i == ".entry") k = $(i + 1); sub(/\(.*/, "", k); n[k] = 1} /griddepcontrol.wait/ {w[k]++} /launch_dependents/ {l[k]++} END {for (k in n) printf "%s %d %d\n", k, w[k], l[k]}'
         cat /tmp/ravel_dump/*.ptx 2>/dev/null | awk "$ptx_pdl" | sort | tee "$out/pdl_ptx.txt"
-        tilings_H=qkv=32x256k4,out=32x256k4,gate_up=32x256k2,down=32x256k8  # 160 128 256 256
-        tilings_I=qkv=16x256k2,out=16x256k2,gate_up=16x256,down=16x256k4  # 160 128 256 256
-        for t in H I; do
-            tilings=tilings_$t
-            step "tilings_$t" 55 bench_rolling.py --layout serving --attention pallas_layers \
-                --layer-tilings "${!tilings}" --rows rolling_step,rolling_step_table --repeats 300 \
-                --label "tiling $t" --results "$out/steps.md"
-        done
+        # split-K doubled: 160, 128, 256 and 256 programs
+        step tilings_H 55 bench_rolling.py --layout serving --attention pallas_layers \
+            --layer-tilings qkv=32x256k4,out=32x256k4,gate_up=32x256k2,down=32x256k8 \
+            --rows rolling_step,rolling_step_table --repeats 300 --label "tiling H" --results "$out/steps.md"
         ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
