@@ -98,6 +98,11 @@ def add_layer_tilings_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def setup_label(layout: str, attention: str, tilings_label: str) -> str:
+    """'(serving layout, pallas_layers attention[, tilings])' for a table's title."""
+    return f"({layout} layout, {attention} attention" + (f", {tilings_label})" if tilings_label else ")")
+
+
 def apply_layer_tilings(text: str) -> str:
     """Puts --layer-tilings' entries into decode_gemms.LAYER_TILINGS (read when the kernels are
     traced); returns a label for the tables, "" where none are given."""

@@ -29,7 +29,9 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-from bench_rolling import add_layer_tilings_argument, apply_layer_tilings, benchmark_model_config, random_observation
+from bench_rolling import (
+    add_layer_tilings_argument, apply_layer_tilings, benchmark_model_config, random_observation, setup_label,
+)
 from flax import nnx
 from report import markdown_table, provenance, publish
 
@@ -240,8 +242,7 @@ def main(argv=None) -> None:
     kinds = ["gemm", "fusion", "attention", "triton", "copy"]
     kinds += sorted({k for counts, _ in rows.values() for k in counts} - set(kinds))
     publish(
-        f"Kernel launches per call, pi0.5 size, bf16 ({args.layout} layout, {args.attention} attention"
-        + (f", {tilings_label})" if tilings_label else ")"),
+        f"Kernel launches per call, pi0.5 size, bf16 {setup_label(args.layout, args.attention, tilings_label)}",
         provenance(card=f"Compiled for {args.target.stem} without a GPU (count_kernels.py; no autotuning)")
         + "; batch 1, 3 cameras, 200 text tokens, K=10, h=1.",
         markdown_table(

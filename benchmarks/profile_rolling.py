@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 from bench_rolling import (
     add_layer_tilings_argument, apply_layer_tilings, benchmark_model_config, random_observation, random_params,
-    size_label,
+    setup_label, size_label,
 )
 from flax import nnx
 from report import markdown_table, provenance, publish
@@ -194,8 +194,7 @@ def main(argv=None) -> None:
     host_top = per_name(host_events(trace))[: args.top]
     span, gaps = kernel_gaps(events, steps) if events else (0.0, [])
     publish(
-        f"{args.function} profile, {size_label(args.small)} ({args.layout} layout, {args.attention} attention"
-        + (f", {tilings_label})" if tilings_label else ")"),
+        f"{args.function} profile, {size_label(args.small)} {setup_label(args.layout, args.attention, tilings_label)}",
         f"{provenance()}; {steps} calls under jax.profiler.trace"
         + ("; each call's outputs freed before the next." if args.drop_outputs else "; each call's outputs held through the next."),
         [

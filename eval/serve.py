@@ -13,6 +13,7 @@ import argparse
 import logging
 
 from eval.policy_args import add_policy_arguments, load_policy_from_args
+from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 
 
 def main(argv=None) -> None:
@@ -30,7 +31,7 @@ def main(argv=None) -> None:
         "openpi's arrays, its numerics bit for bit)",
     )
     parser.add_argument(
-        "--attention", choices=["xla", "cudnn", "pallas", "pallas_layers"], default="xla",
+        "--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla",
         help="rolling: attention kernels (xla: openpi's numerics; cudnn: fused; pallas: the action "
         "expert's cached attention; pallas_layers: its whole cached layers, with --layout "
         "serving; all but xla NVIDIA GPUs only)",
