@@ -22,7 +22,9 @@
 # which kernels' PTX waits on the grid before them, and a tiling with more splits (about 330 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
-# each writes its log and table under OUT_DIR.
+# each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
+# device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
+# stayed behind).
 #
 #   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P
 #
@@ -40,11 +42,11 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/ravel_jax_xla_cache JAX_PERSISTENT_CACHE_M
 export JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1
 mkdir -p "$out"
 
-step() {  # step NAME SECONDS ARGS...: runs one benchmark, logs to OUT_DIR/NAME.log
+step() {  # step NAME SECONDS ARGS...: runs one benchmark, its log appended to OUT_DIR/log.txt
     local name=$1 seconds=$2
     shift 2
-    echo "== $name (limit ${seconds} s)"
-    timeout "$seconds" python3 "$@" 2>&1 | grep -v "^W0\|^I0" | tee "$out/$name.log"
+    echo "== $name (limit ${seconds} s)" | tee -a "$out/log.txt"
+    timeout "$seconds" python3 "$@" 2>&1 | grep -v "^W0\|^I0" | tee -a "$out/log.txt"
 }
 
 # The goal rows first: cold, at 31e6ced on an H200, the rows up to sync_rolling_10 took the
@@ -270,7 +272,9 @@ case $part in
         XLA_FLAGS="--xla_gpu_enable_pdl=false --xla_gpu_enable_pdl_launch=false" \
             step profile_pdl_off 40 profile_rolling.py --layout serving --attention pallas_layers \
             --steps 20 --top 12 --drop-outputs --results "$out/profiles.md"
-        XLA_FLAGS="--xla_dump_to=/tmp/ravel_dump --xla_dump_hlo_module_re=jit_rolling_step" \
+        # compiled anew (the persistent cache's hit in the first run compiled nothing to dump)
+        JAX_ENABLE_COMPILATION_CACHE=false \
+            XLA_FLAGS="--xla_dump_to=/tmp/ravel_dump --xla_dump_hlo_module_re=jit_rolling_step" \
             step dump 50 bench_rolling.py --layout serving --attention pallas_layers \
             --rows rolling_step --repeats 5
         ls /tmp/ravel_dump | sed 's/.*\.//' | sort | uniq -c | tee "$out/dump_files.txt"
