@@ -19,7 +19,8 @@ in 5 programs and made the rolling step 1.27x slower (H200, 31e6ced). Each progr
 block's unnormalised output and its row maxima and sums; the join (one program per row block
 and 32 head-dim columns, loading every block's partials at once: a loop over the 17 blocks took
 14 us a layer on the H100, fa20800) rescales them to the rows' global maximum (a block whose
-keys are all masked gets weight exp(MASK_VALUE - max) = 0) and writes the output.
+keys are all masked gets weight exp(MASK_VALUE - max) = 0) and writes the output. Each program
+may let the next kernel launch as it starts (`grid_dependency`).
 
 Numerics: logits and softmax in float32, as openpi; the unnormalised probabilities are rounded
 to the value dtype for the PV product (openpi rounds the normalised ones), so outputs agree
@@ -36,6 +37,8 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
+
+from ravel_jax.models.grid_dependency import release_dependents
 
 Array = jax.Array
 
@@ -60,7 +63,7 @@ class QkvRows(NamedTuple):
 
 def _kernel(
     layer_ref, new_ref, kv_ref, bias_ref, acc_ref, max_ref, sum_ref,
-    *, cache_len: int, block: int, new_len: int, qkv_rows: QkvRows | None,
+    *, cache_len: int, block: int, new_len: int, qkv_rows: QkvRows | None, interpret: bool,
 ):
     """One program: rows [16 r, 16 r + 16) of KV head k of batch b against key block j.
 
@@ -70,7 +73,8 @@ def _kernel(
     may attend, MASK_VALUE elsewhere); acc_ref [B, K, J, R, H], max_ref and sum_ref
     [B, K, J, R], float32.
     """
-    b, k, r, j = pl.program_id(0), pl.program_id(1), pl.program_id(2), pl.program_id(3)
+    b, k, j = pl.program_id(0), pl.program_id(1), pl.program_id(3)
+    r = release_dependents(pl.program_id(2), interpret=interpret)
     rows = pl.ds(r * ROWS, ROWS)
     head_dim = kv_ref.shape[-1]
     if qkv_rows is None:
@@ -121,7 +125,7 @@ def _kernel(
         attend(new_block(0), new_block(1), bias)
 
 
-def _join_kernel(acc_ref, max_ref, sum_ref, out_ref, *, blocks: int, columns: int):
+def _join_kernel(acc_ref, max_ref, sum_ref, out_ref, *, blocks: int, columns: int, interpret: bool):
     """One program: rows [16 r, 16 r + 16) of KV head k of batch b, columns [c C, c C + C) of
     the head dim (C = `columns`), joined over the `blocks` key blocks in one pass: every
     block's partials are loaded at once (no loop over the blocks, whose loads would wait on
@@ -130,7 +134,8 @@ def _join_kernel(acc_ref, max_ref, sum_ref, out_ref, *, blocks: int, columns: in
     acc_ref [B, K, Jp, R, H], max_ref and sum_ref [B, K, Jp, R] (float32; Jp >= blocks a power
     of two, the rows past `blocks` never written nor read); out_ref [B, K, R, H].
     """
-    b, k, r, c = pl.program_id(0), pl.program_id(1), pl.program_id(2), pl.program_id(3)
+    b, k, c = pl.program_id(0), pl.program_id(1), pl.program_id(3)
+    r = release_dependents(pl.program_id(2), interpret=interpret)
     rows = pl.ds(r * ROWS, ROWS)
     valid = jnp.arange(max_ref.shape[2]) < blocks
     maxima = plgpu.load(max_ref.at[b, k, :, rows], mask=valid[:, None], other=MASK_VALUE)  # [Jp, 16]
@@ -178,7 +183,8 @@ def _attend(new, cache, layer, mask, heads, out_dtype, keys_per_block, interpret
     partial = jax.ShapeDtypeStruct((b, kv_heads, blocks_padded, rows_padded), jnp.float32)
     partials = pl.pallas_call(
         functools.partial(
-            _kernel, cache_len=cache_len, block=block, new_len=new_padded, qkv_rows=qkv_rows
+            _kernel, cache_len=cache_len, block=block, new_len=new_padded, qkv_rows=qkv_rows,
+            interpret=interpret,
         ),
         out_shape=(
             jax.ShapeDtypeStruct((b, kv_heads, blocks_padded, rows_padded, h), jnp.float32),
@@ -191,7 +197,7 @@ def _attend(new, cache, layer, mask, heads, out_dtype, keys_per_block, interpret
         name="decode_attention",
     )(layer, new, cache, bias)
     out = pl.pallas_call(
-        functools.partial(_join_kernel, blocks=key_blocks, columns=join_columns),
+        functools.partial(_join_kernel, blocks=key_blocks, columns=join_columns, interpret=interpret),
         out_shape=jax.ShapeDtypeStruct((b, kv_heads, rows_padded, h), out_dtype),
         grid=(b, kv_heads, rows_padded // ROWS, h // join_columns),
         compiler_params=plgpu.CompilerParams(num_warps=8, num_stages=1),

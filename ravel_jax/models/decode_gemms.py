@@ -21,6 +21,7 @@ fixed order (`_finish`). At M = 10 the kernels are bound by latency and by the S
 occupy, not by bandwidth, so split-K pays where a product has few column blocks (the 1,024
 columns of the output and down products). The norm is recomputed by every program from x (M
 rows, read from L2), its blocks loaded together. Rows past M are masked, never read or written.
+Each program may let the next kernel launch as it starts (`grid_dependency`).
 
 Weights may be stored in another dtype than the activations: each tile is cast to x's dtype on
 chip, as the einsum path casts its slice. Modulations are one stack per norm [L, M, 3D]
@@ -43,6 +44,8 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
+
+from ravel_jax.models.grid_dependency import release_dependents
 
 Array = jax.Array
 
@@ -231,7 +234,7 @@ def _norm_matmul_kernel(
     """
     split, refs = _split_refs(split, refs)
     *positions_ref, out_ref = refs
-    row0, j = pl.program_id(0) * ROWS, pl.program_id(1)
+    row0, j = release_dependents(pl.program_id(0), interpret=split.interpret) * ROWS, pl.program_id(1)
     layer = layer_ref[0]
     m, width = x_ref.shape
     steps = width // block_k
@@ -297,7 +300,7 @@ def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, bloc
     `_Split`'s refs around out_ref.
     """
     split, (out_ref,) = _split_refs(split, refs)
-    row0, j = pl.program_id(0) * ROWS, pl.program_id(1)
+    row0, j = release_dependents(pl.program_id(0), interpret=split.interpret) * ROWS, pl.program_id(1)
     layer = layer_ref[0]
     m, inner = h_ref.shape
     width = x_ref.shape[1]
