@@ -43,6 +43,7 @@ from flax import nnx
 from report import markdown_table, provenance, publish
 
 from ravel_jax.config import Pi0Config
+from ravel_jax.models import grid_dependency
 from ravel_jax.models.decode_gemms import LAYER_TILINGS, parse_layer_tilings
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.observation import Observation
@@ -90,25 +91,34 @@ def benchmark_model_config(horizon: int, text_tokens: int, small: bool) -> Pi0Co
     )
 
 
-def add_layer_tilings_argument(parser: argparse.ArgumentParser) -> None:
+def add_kernel_arguments(parser: argparse.ArgumentParser) -> None:
+    """The Pallas kernels' settings that benchmarks try: --layer-tilings and --early-release."""
     parser.add_argument(
         "--layer-tilings", default="",
         help="pallas_layers' product tilings to use instead of decode_gemms.LAYER_TILINGS', e.g. "
         "qkv=32x256k4,down=16x256k8 (NxK[sS][wW][kP], decode_gemms.Tiling.parse)",
     )
+    parser.add_argument(
+        "--early-release", action="store_true",
+        help="the Pallas kernels' programs let the next kernel launch as they start "
+        "(ravel_jax.models.grid_dependency.EARLY_RELEASE)",
+    )
 
 
-def setup_label(layout: str, attention: str, tilings_label: str) -> str:
-    """'(serving layout, pallas_layers attention[, tilings])' for a table's title."""
-    return f"({layout} layout, {attention} attention" + (f", {tilings_label})" if tilings_label else ")")
+def setup_label(layout: str, attention: str, kernels_label: str) -> str:
+    """'(serving layout, pallas_layers attention[, kernel settings])' for a table's title."""
+    return f"({layout} layout, {attention} attention" + (f", {kernels_label})" if kernels_label else ")")
 
 
-def apply_layer_tilings(text: str) -> str:
-    """Puts --layer-tilings' entries into decode_gemms.LAYER_TILINGS (read when the kernels are
-    traced); returns a label for the tables, "" where none are given."""
-    tilings = parse_layer_tilings(text)
+def apply_kernel_arguments(args: argparse.Namespace) -> str:
+    """Puts `add_kernel_arguments`' settings where the kernels read them when they are traced
+    (decode_gemms.LAYER_TILINGS, grid_dependency.EARLY_RELEASE); returns a label for the
+    tables, "" where none are given."""
+    tilings = parse_layer_tilings(args.layer_tilings)
     LAYER_TILINGS.update(tilings)
-    return f"tilings {text}" if tilings else ""
+    grid_dependency.EARLY_RELEASE = args.early_release
+    parts = [f"tilings {args.layer_tilings}" if tilings else "", "early release" if args.early_release else ""]
+    return ", ".join(filter(None, parts))
 
 
 def size_label(small: bool) -> str:
@@ -166,7 +176,7 @@ def main(argv=None) -> None:
     parser.add_argument("--label", default="", help="names this run's variant (flags)")
     parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
     parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla")
-    add_layer_tilings_argument(parser)
+    add_kernel_arguments(parser)
     parser.add_argument("--prefill-gemms", choices=PREFILL_GEMMS,
                         help="how encode_context's GEMMs compile (default: the layout's)")
     parser.add_argument("--results", help="Markdown file to append the table to")
@@ -174,7 +184,7 @@ def main(argv=None) -> None:
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--rows", help="comma-separated subset of rows to measure (default: all)")
     args = parser.parse_args(argv)
-    tilings_label = apply_layer_tilings(args.layer_tilings)
+    kernels_label = apply_kernel_arguments(args)
 
     rolling_config = RollingConfig(args.slots, args.actions_per_slot)
     model_config = benchmark_model_config(rolling_config.horizon, args.text_tokens, args.small)
@@ -306,7 +316,7 @@ def main(argv=None) -> None:
             roof = max(gflop * 1e9 / PEAK_FLOPS, mb * 1e6 / PEAK_BYTES) * 1e3
             roofline = [f"{gflop:.1f}", f"{mb:.0f}", f"{roof:.3f}"]
         table_rows.append([name, f"{median:.3f}", f"{p95:.3f}", f"{worst:.3f}", ratio, *roofline])
-    parts = [f"{policy.prefill_gemms} prefill GEMMs", tilings_label, args.label]
+    parts = [f"{policy.prefill_gemms} prefill GEMMs", kernels_label, args.label]
     label = "".join(f", {part}" for part in parts if part)
     publish(
         f"Rolling inference latency, {size_label(args.small)} ({args.layout} layout, {args.attention} attention{label})",

@@ -22,15 +22,17 @@ from __future__ import annotations
 
 import argparse
 import collections
+import os
 import re
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 from bench_rolling import (
-    add_layer_tilings_argument, apply_layer_tilings, benchmark_model_config, random_observation, setup_label,
+    add_kernel_arguments, apply_kernel_arguments, benchmark_model_config, random_observation, setup_label,
 )
 from flax import nnx
 from report import markdown_table, provenance, publish
@@ -204,27 +206,50 @@ def count_launches(computations, name: str) -> collections.Counter:
     return counts
 
 
+def grid_dependency_instructions(ptx: str) -> dict[str, tuple[int, int]]:
+    """{kernel: (griddepcontrol.wait count, griddepcontrol.launch_dependents count)} of each
+    `.entry` in PTX text."""
+    found, kernel = {}, None
+    for line in ptx.splitlines():
+        if entry := re.search(r"\.entry\s+([\w$]+)", line):
+            kernel = entry.group(1)
+            found[kernel] = (0, 0)
+        elif kernel is not None and "griddepcontrol." in line:
+            waits, releases = found[kernel]
+            found[kernel] = (waits + ("griddepcontrol.wait" in line), releases + ("launch_dependents" in line))
+    return found
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--layout", choices=["serving", "stacked"], default="serving")
     parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla")
-    add_layer_tilings_argument(parser)
+    add_kernel_arguments(parser)
     parser.add_argument("--functions", default="rolling_step,rolling_step_table",
                         help=f"comma-separated, of {', '.join(FUNCTIONS)}")
     parser.add_argument("--target", type=Path, default=HERE / "h100_sxm.txtpb")
     parser.add_argument("--hlo", type=Path, help="folder to write each function's optimised HLO to")
+    parser.add_argument(
+        "--grid-dependency", action="store_true",
+        help="also read the compiled PTX: which kernels wait on the kernels before them and which "
+        "let the next launch early (programmatic dependent launch)",
+    )
     parser.add_argument("--results", help="Markdown file to append the table to")
     args = parser.parse_args(argv)
-    tilings_label = apply_layer_tilings(args.layer_tilings)
+    kernels_label = apply_kernel_arguments(args)
     wanted = args.functions.split(",")
     if unknown := sorted(set(wanted) - set(FUNCTIONS)):
         raise SystemExit(f"--functions: unknown {unknown}; known: {', '.join(FUNCTIONS)}")
 
+    ptx_dir = None
+    if args.grid_dependency:  # before the CUDA plugin starts and reads XLA_FLAGS
+        ptx_dir = Path(tempfile.mkdtemp(prefix="count_kernels_ptx_"))
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_dump_to={ptx_dir} --xla_dump_emitter_re=.*"
     device = compile_only_device(args.target)
     if args.attention == "cudnn":
         answer_cudnn_checks_for_hopper()
     calls = calls_of(device, args.layout, args.attention)
-    rows = {}
+    rows, dependencies, seen = {}, {}, set()
     for name in wanted:
         counts, start = collections.Counter(), time.perf_counter()
         for part, (jitted, fn_args) in enumerate(calls[name]):
@@ -235,6 +260,12 @@ def main(argv=None) -> None:
                 (args.hlo / f"{name}{f'.{part}' if part else ''}.hlo.txt").write_text(hlo)
             computations, entry = parse_computations(hlo)
             counts += count_launches(computations, entry)
+        if ptx_dir is not None:  # the PTX files this function's compiles added to the dump
+            new = sorted(set(ptx_dir.glob("*.ptx")) - seen)
+            seen.update(new)
+            dependencies[name] = {}
+            for path in new:
+                dependencies[name].update(grid_dependency_instructions(path.read_text()))
         seconds = time.perf_counter() - start
         rows[name] = (counts, seconds)
         print(f"{name}: {sum(rows[name][0].values())} kernels (compiled in {seconds:.0f} s)", file=sys.stderr)
@@ -242,7 +273,7 @@ def main(argv=None) -> None:
     kinds = ["gemm", "fusion", "attention", "triton", "copy"]
     kinds += sorted({k for counts, _ in rows.values() for k in counts} - set(kinds))
     publish(
-        f"Kernel launches per call, pi0.5 size, bf16 {setup_label(args.layout, args.attention, tilings_label)}",
+        f"Kernel launches per call, pi0.5 size, bf16 {setup_label(args.layout, args.attention, kernels_label)}",
         provenance(card=f"Compiled for {args.target.stem} without a GPU (count_kernels.py; no autotuning)")
         + "; batch 1, 3 cameras, 200 text tokens, K=10, h=1.",
         markdown_table(
@@ -251,6 +282,27 @@ def main(argv=None) -> None:
         ),
         args.results,
     )
+    if ptx_dir is not None:
+        rows_pdl = []
+        for name, kernels in dependencies.items():
+            unreleased = sorted(k for k, (_, releases) in kernels.items() if not releases)
+            rows_pdl.append([
+                name, len(kernels), sum(1 for waits, _ in kernels.values() if waits),
+                sum(1 for _, releases in kernels.values() if releases), ", ".join(unreleased) or "-",
+            ])
+        publish(
+            f"Programmatic dependent launch in the compiled kernels, pi0.5 size, bf16 "
+            f"{setup_label(args.layout, args.attention, kernels_label)}",
+            provenance(card=f"Compiled for {args.target.stem} without a GPU (count_kernels.py --grid-dependency)")
+            + "; distinct kernels of each function's PTX: those that begin with griddepcontrol.wait (run "
+            "only once the kernels before have finished) and those that execute launch_dependents (let "
+            "the next kernel launch while they run).",
+            markdown_table(
+                ["function", "kernels:", "wait:", "release:", "kernels that do not release"], rows_pdl
+            ),
+            args.results,
+        )
+
 
 if __name__ == "__main__":
     main()

@@ -25,7 +25,7 @@ import time
 import jax
 import jax.numpy as jnp
 from bench_rolling import (
-    add_layer_tilings_argument, apply_layer_tilings, benchmark_model_config, random_observation, random_params,
+    add_kernel_arguments, apply_kernel_arguments, benchmark_model_config, random_observation, random_params,
     setup_label, size_label,
 )
 from flax import nnx
@@ -126,7 +126,7 @@ def main(argv=None) -> None:
     parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
     parser.add_argument("--function", choices=["rolling_step", "encode_context"], default="rolling_step")
     parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla")
-    add_layer_tilings_argument(parser)
+    add_kernel_arguments(parser)
     parser.add_argument(
         "--drop-outputs", action="store_true",
         help="free each call's outputs before the next call (as a control loop that has copied its "
@@ -136,7 +136,7 @@ def main(argv=None) -> None:
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--results", help="Markdown file to append the tables to")
     args = parser.parse_args(argv)
-    tilings_label = apply_layer_tilings(args.layer_tilings)
+    kernels_label = apply_kernel_arguments(args)
 
     config = benchmark_model_config(horizon=10, text_tokens=200, small=args.small)
     graphdef, params = random_params(config, seed=0)
@@ -194,7 +194,7 @@ def main(argv=None) -> None:
     host_top = per_name(host_events(trace))[: args.top]
     span, gaps = kernel_gaps(events, steps) if events else (0.0, [])
     publish(
-        f"{args.function} profile, {size_label(args.small)} {setup_label(args.layout, args.attention, tilings_label)}",
+        f"{args.function} profile, {size_label(args.small)} {setup_label(args.layout, args.attention, kernels_label)}",
         f"{provenance()}; {steps} calls under jax.profiler.trace"
         + ("; each call's outputs freed before the next." if args.drop_outputs else "; each call's outputs held through the next."),
         [

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from count_kernels import count_launches, opcode_of, parse_computations  # noqa: E402
+from count_kernels import count_launches, grid_dependency_instructions, opcode_of, parse_computations  # noqa: E402
 
 # A scan of 3 steps as XLA's GPU compiler emits it for an H100 (trimmed): a GEMM fusion and two
 # loop fusions per step, a compare fusion as the loop condition, a reduction after the loop.
@@ -73,3 +73,35 @@ def test_a_loop_of_unknown_length_is_an_error_not_a_guess():
     hlo = HLO.replace(',"known_trip_count":{"n":"3"}', "").replace('{"known_trip_count":{"n":"3"},', "{")
     with pytest.raises(ValueError, match="while loop without a known trip count"):
         count_launches(*parse_computations(hlo))
+
+
+def test_reads_each_kernels_grid_dependency_instructions_off_its_ptx():
+    # Trimmed from the PTX XLA compiles for an H100: a fusion that waits and releases, a Pallas
+    # kernel that only waits, a kernel with neither.
+    ptx = """\
+.visible .entry gemm_fusion_dot_7(
+	.param .u64 .ptr .align 16 gemm_fusion_dot_7_param_0
+)
+{
+	griddepcontrol.wait;
+	ld.global.b32 { %r1 }, [ %rd1 + 0 ];
+	griddepcontrol.launch_dependents;
+	ret;
+}
+.visible .entry norm_geglu(
+	.param .u64 .ptr .align 256 norm_geglu_param_0
+)
+{
+	griddepcontrol.wait;
+	ret;
+}
+.entry copy_kernel$1(
+)
+{
+	ret;
+}
+"""
+    assert grid_dependency_instructions(ptx) == {
+        "gemm_fusion_dot_7": (1, 1), "norm_geglu": (1, 0), "copy_kernel$1": (0, 0),
+    }
+
