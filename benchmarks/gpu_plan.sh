@@ -20,19 +20,21 @@
 # each call's outputs freed before the next, after the step under xla and pallas_layers (about
 # 300 s). Part P: the step with programmatic dependent launch (on by default in jax 0.11.2) off,
 # which kernels' PTX waits on the grid before them, and a tiling with more splits (about 330 s).
+# Part Q: the Pallas kernels releasing the next kernel as they start, against the default, twice
+# each in turn, then both profiles (about 250 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -286,6 +288,25 @@ case $part in
             --layer-tilings qkv=32x256k4,out=32x256k4,gate_up=32x256k2,down=32x256k8 \
             --rows rolling_step,rolling_step_table --repeats 300 --label "tiling H" --results "$out/steps.md"
         ;;
+    Q)  # after P: XLA begins every kernel with griddepcontrol.wait, and its GEMM fusions let
+        # the next kernel launch early (launch_dependents); the Pallas kernels did not. With
+        # --early-release (grid_dependency.EARLY_RELEASE) each of their programs executes it
+        # right after the wait. The step without and with it, alternately, each in its own
+        # process, then the profiles with outputs freed, whose sums must agree
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        for round in 1 2; do
+            step "default_$round" 60 bench_rolling.py --layout serving --attention pallas_layers \
+                --rows rolling_step,rolling_step_table --repeats 300 --label "round $round" \
+                --results "$out/steps.md"
+            step "early_release_$round" 60 bench_rolling.py --layout serving --attention pallas_layers \
+                --early-release --rows rolling_step,rolling_step_table --repeats 300 --label "round $round" \
+                --results "$out/steps.md"
+        done
+        step profile 40 profile_rolling.py --layout serving --attention pallas_layers \
+            --steps 20 --top 12 --drop-outputs --results "$out/profiles.md"
+        step profile_early_release 40 profile_rolling.py --layout serving --attention pallas_layers \
+            --early-release --steps 20 --top 12 --drop-outputs --results "$out/profiles.md"
+        ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
@@ -296,7 +317,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, E, F, G, H, I, J, K, L, M, N, O or P, got $part" >&2
+        echo "part must be A, B, C, E, F, G, H, I, J, K, L, M, N, O, P or Q, got $part" >&2
         exit 2
         ;;
 esac
