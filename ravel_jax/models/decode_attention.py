@@ -52,6 +52,20 @@ def _round_up(n: int, m: int) -> int:
     return -(-n // m) * m
 
 
+class _Rows(NamedTuple):
+    """A KV head's query rows, R = T * G (row t * G + g), and R and the T new keys each padded
+    to whole blocks of 16."""
+
+    rows: int
+    rows_padded: int
+    new_padded: int
+
+
+def _rows(tokens: int, heads: int, kv_heads: int) -> _Rows:
+    rows = tokens * (heads // kv_heads)
+    return _Rows(rows, _round_up(rows, ROWS), _round_up(tokens, ROWS))
+
+
 class QkvRows(NamedTuple):
     """Where the kernel finds q and the new keys and values when they come as the q/k/v
     projection's rows [B * T, (N + 2K) H] (RoPE applied, q scaled: `decode_gemms.norm_matmul`
@@ -166,8 +180,7 @@ def _attend(new, cache, layer, mask, heads, out_dtype, keys_per_block, interpret
     b, t = mask.shape[:2]
     cache_len, kv_heads, h = cache.shape[3:]
     groups = heads // kv_heads
-    rows, rows_padded = t * groups, _round_up(t * groups, ROWS)
-    new_padded = _round_up(t, ROWS)
+    rows, rows_padded, new_padded = _rows(t, heads, kv_heads)
     block = keys_per_block if cache_len >= keys_per_block else ROWS
     key_blocks = -(-cache_len // block) + 1
     # bias [B, R, P + Tn]: each query's mask row, repeated for its G heads; padding masked.
@@ -239,8 +252,7 @@ def decode_attention(
             f"{k_new.shape}, {v_new.shape}"
         )
     groups = n // kv_heads
-    rows, rows_padded = t * groups, _round_up(t * groups, ROWS)
-    new_padded = _round_up(t, ROWS)
+    rows, rows_padded, new_padded = _rows(t, n, kv_heads)
     # Per KV head: its query rows r = t * G + g, then its new keys and values, each padded, in
     # one array [B, K, R + 2 Tn, H] (one XLA fusion makes it, where three arrays take three).
     q_rows = q.reshape(b, t, kv_heads, groups, h).transpose(0, 2, 1, 3, 4).reshape(b, kv_heads, rows, h)
