@@ -7,7 +7,9 @@ included: nothing in a kernel runs before the kernels it follows have finished a
 writes are visible. A kernel launched so may be placed on the SMs, up to that wait, once every
 program of the kernel before it has executed `griddepcontrol.launch_dependents` or exited.
 XLA's GEMM fusions execute it; the Pallas kernels did not, so each kernel after them launched
-only as their last programs exited (the compiled step's PTX, benchmarks/RESULTS.md, part P).
+only as their last programs exited (benchmarks/count_kernels.py --grid-dependency reads this
+off the compiled PTX; benchmarks/RESULTS.md, "Programmatic dependent launch in the compiled
+step").
 
 `release_dependents` executes it in a program right after that wait, so that the next
 kernel's programs can be launched and reach their own wait while this kernel still runs. It
