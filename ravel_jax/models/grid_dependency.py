@@ -15,6 +15,8 @@ step").
 kernel's programs can be launched and reach their own wait while this kernel still runs. It
 cannot change a result: the dependent's wait still holds it until this whole kernel is done.
 Whether it pays is measured in the step (`EARLY_RELEASE`, the benchmarks' --early-release).
+griddepcontrol is PTX for sm_90 (Hopper) and newer: on an older GPU the release does not
+assemble, so leave EARLY_RELEASE off there.
 """
 
 from __future__ import annotations
