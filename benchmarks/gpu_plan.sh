@@ -19,7 +19,7 @@
 # command buffers that XLA does not re-record every call (about 330 s). Part O: the same with
 # each call's outputs freed before the next, after the step under xla and pallas_layers (about
 # 300 s). Part P: the step with programmatic dependent launch (on by default in jax 0.11.2) off,
-# which kernels' PTX waits on the grid before them, and a tiling with more splits (about 330 s).
+# and a tiling with more splits (about 300 s).
 # Part Q: the Pallas kernels releasing the next kernel as they start, against the default, twice
 # each in turn, then both profiles (about 250 s).
 # Parts B and C are issue 7's runtime tables.
@@ -261,9 +261,9 @@ case $part in
         # lets a kernel start while the one before it finishes where the kernel waits on the
         # grid before it (griddepcontrol.wait) before reading what that grid wrote. Does XLA
         # launch the Pallas kernels so? The step under pallas_layers with PDL on and off, each in
-        # its own process; the profiles with outputs freed, whose sums must agree; the compiled
-        # step's PTX, each kernel's waits and triggers; then a tiling with twice LAYER_TILINGS'
-        # splits
+        # its own process; the profiles with outputs freed, whose sums must agree; then a tiling
+        # with twice LAYER_TILINGS' splits. Which kernels wait and which release the next is read
+        # off the PTX without a GPU: count_kernels.py --grid-dependency
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step variants 150 rolling_variants.py --rows rolling_step,rolling_step_table \
             --repeats 300 --timeout 70 --variant pallas_layers=serving/pallas_layers \
@@ -274,15 +274,6 @@ case $part in
         XLA_FLAGS="--xla_gpu_enable_pdl=false --xla_gpu_enable_pdl_launch=false" \
             step profile_pdl_off 40 profile_rolling.py --layout serving --attention pallas_layers \
             --steps 20 --top 12 --drop-outputs --results "$out/profiles.md"
-        # compiled anew (the persistent cache's hit in the first run compiled nothing to dump)
-        JAX_ENABLE_COMPILATION_CACHE=false \
-            XLA_FLAGS="--xla_dump_to=/tmp/ravel_dump --xla_dump_hlo_module_re=jit_rolling_step" \
-            step dump 50 bench_rolling.py --layout serving --attention pallas_layers \
-            --rows rolling_step --repeats 5
-        ls /tmp/ravel_dump | sed 's/.*\.//' | sort | uniq -c | tee "$out/dump_files.txt"
-        # each kernel of the PTX: name, griddepcontrol.wait count, launch_dependents count
-        ptx_pdl='/\.entry/ {for (i = 1; i < NF; i++) if ($i == ".entry") k = $(i + 1); sub(/\(.*/, "", k); n[k] = 1} /griddepcontrol.wait/ {w[k]++} /launch_dependents/ {l[k]++} END {for (k in n) printf "%s %d %d\n", k, w[k], l[k]}'
-        cat /tmp/ravel_dump/*.ptx 2>/dev/null | awk "$ptx_pdl" | sort | tee "$out/pdl_ptx.txt"
         # split-K doubled: 160, 128, 256 and 256 programs
         step tilings_H 55 bench_rolling.py --layout serving --attention pallas_layers \
             --layer-tilings qkv=32x256k4,out=32x256k4,gate_up=32x256k2,down=32x256k8 \
