@@ -317,9 +317,9 @@ def main(argv=None) -> None:
             roofline = [f"{gflop:.1f}", f"{mb:.0f}", f"{roof:.3f}"]
         table_rows.append([name, f"{median:.3f}", f"{p95:.3f}", f"{worst:.3f}", ratio, *roofline])
     parts = [f"{policy.prefill_gemms} prefill GEMMs", kernels_label, args.label]
-    label = "".join(f", {part}" for part in parts if part)
     publish(
-        f"Rolling inference latency, {size_label(args.small)} ({args.layout} layout, {args.attention} attention{label})",
+        f"Rolling inference latency, {size_label(args.small)} "
+        f"{setup_label(args.layout, args.attention, ', '.join(filter(None, parts)))}",
         f"{provenance()}; batch 1, 3 cameras, {args.text_tokens} text tokens, K={args.slots}, "
         f"h={args.actions_per_slot}. Ratio: median over sync_full_10 (the full-denoising baseline, "
         f"measured in the same run). Roofline: XLA cost analysis at {PEAK_FLOPS / 1e12:.0f} TFLOP/s "
