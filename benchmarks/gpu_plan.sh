@@ -21,20 +21,22 @@
 # 300 s). Part P: the step with programmatic dependent launch (on by default in jax 0.11.2) off,
 # and a tiling with more splits (about 300 s).
 # Part Q: the Pallas kernels releasing the next kernel as they start, against the default, twice
-# each in turn, then both profiles (about 250 s).
+# each in turn, then both profiles (about 250 s). Part R: each layer's output projection and MLP
+# as one chained kernel, against the default, twice each in turn, then both profiles, whose sums
+# must agree (about 300 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|R
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|R}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|R}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -298,6 +300,27 @@ case $part in
         step profile_early_release 40 profile_rolling.py --layout serving --attention pallas_layers \
             --early-release --steps 20 --top 12 --drop-outputs --results "$out/profiles.md"
         ;;
+    R)  # after Q: the output projection, the GeGLU and the MLP's second product as one kernel
+        # of three phases (decode_gemms.output_mlp), each phase's programs loading their first
+        # weights before they wait for the phase before. The first step compiles cold (part Q's
+        # first overran 60 s); a chained step that hangs stops at its limit.
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        for round in 1 2; do
+            step "default_$round" 150 bench_rolling.py --layout serving --attention pallas_layers \
+                --rows rolling_step,rolling_step_table --repeats 300 --label "round $round" \
+                --results "$out/steps.md"
+            step "chained_$round" 90 bench_rolling.py --layout serving --attention pallas_layers \
+                --chain-output-mlp --rows rolling_step,rolling_step_table --repeats 300 --label "round $round" \
+                --results "$out/steps.md"
+        done
+        step chained_early_release 60 bench_rolling.py --layout serving --attention pallas_layers \
+            --chain-output-mlp --early-release --rows rolling_step,rolling_step_table --repeats 300 \
+            --results "$out/steps.md"
+        step profile 40 profile_rolling.py --layout serving --attention pallas_layers \
+            --steps 20 --top 12 --drop-outputs --results "$out/profiles.md"
+        step profile_chained 40 profile_rolling.py --layout serving --attention pallas_layers \
+            --chain-output-mlp --steps 20 --top 12 --drop-outputs --results "$out/profiles.md"
+        ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
@@ -308,7 +331,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, E, F, G, H, I, J, K, L, M, N, O, P or Q, got $part" >&2
+        echo "part must be A, B, C, E, F, G, H, I, J, K, L, M, N, O, P, Q or R, got $part" >&2
         exit 2
         ;;
 esac
