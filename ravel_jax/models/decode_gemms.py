@@ -589,38 +589,19 @@ class _Plan(NamedTuple):
         return self.grid[0] * self.grid[1]
 
 
-def _opaque_zero(value: Array, interpret: bool) -> Array:
-    """0, computed from the int32 scalar `value` by inline PTX that the compiler cannot see
-    through, so that what uses the 0 keeps `value`'s computation (the interpreter runs no PTX)."""
-    if interpret:
-        return jnp.zeros((), jnp.int32)
-    [zero] = plgpu.elementwise_inline_asm(
-        "mov.u32 $0, 0;",
-        args=[jnp.full((1,), value, jnp.int32)],
-        constraints="=r,r",
-        pack=1,
-        result_shape_dtypes=[jax.ShapeDtypeStruct((1,), jnp.int32)],
-    )
-    return jnp.sum(zero)
-
-
-def _spin_until(counter_ref, index: int, target: int, interpret: bool) -> None:
-    """Waits until counter_ref[index] >= target: volatile loads until it is, then one no-op
-    acquire-release atomic on it, which the loads after it do not pass. (Spinning on atomics
-    instead queues every waiting program's atomics at the counter, ahead of the increments
-    they wait for.) The atomic adds a 0 made from the last load, which keeps the loop: with
-    its result unused the compiler drops it."""
+def _spin_until(counter_ref, index: int, target: int) -> None:
+    """Waits until counter_ref[index] >= target, reading it with acquire-release atomics (each
+    a no-op add, which neither the compiler drops nor the loads after it pass)."""
     def unmet(carry):
         return carry[0] < target
 
     def read(carry):
-        _, at = carry
-        return plgpu.load(counter_ref.at[at], volatile=True), at
+        _, at, zero = carry
+        return plgpu.atomic_add(counter_ref, (at,), zero), at, zero
 
-    # The index rides in the carry: as a constant of the body it would break the
+    # Index and increment ride in the carry: as constants of the body they would break the
     # interpreter's discharge of the loop.
-    seen, _ = jax.lax.while_loop(unmet, read, (jnp.int32(0), jnp.int32(index)))
-    plgpu.atomic_add(counter_ref, (jnp.int32(index),), _opaque_zero(seen, interpret))
+    jax.lax.while_loop(unmet, read, (jnp.int32(0), jnp.int32(index), jnp.zeros((), jnp.int32)))
 
 
 def _chain(ticket, counter_ref, plans, bodies, partial_refs, interpret: bool) -> None:
@@ -644,7 +625,7 @@ def _chain(ticket, counter_ref, plans, bodies, partial_refs, interpret: bool) ->
         return done
 
     def ready(p):
-        return lambda: _spin_until(counter_ref, _FINISHED + p - 1, plans[p - 1].tiles, interpret)
+        return lambda: _spin_until(counter_ref, _FINISHED + p - 1, plans[p - 1].tiles)
 
     for p, (plan, body, partial_ref) in enumerate(zip(plans, bodies, partial_refs)):
         _, columns, splits = plan.grid
