@@ -21,24 +21,20 @@
 # 300 s). Part P: the step with programmatic dependent launch (on by default in jax 0.11.2) off,
 # and a tiling with more splits (about 300 s).
 # Part Q: the Pallas kernels releasing the next kernel as they start, against the default, twice
-# each in turn, then both profiles (about 250 s). Part R: each layer's output projection and MLP
-# as one chained kernel, against the default, twice each in turn, then both profiles, whose sums
-# must agree (about 300 s). Part S: the chained kernel under tilings whose programs are small
-# enough to be resident together, against the default and against the same tilings unchained,
-# then the chained profile (about 250 s).
+# each in turn, then both profiles (about 250 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|R|S
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|R|S}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|R|S}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -302,51 +298,6 @@ case $part in
         step profile_early_release 40 profile_rolling.py --layout serving --attention pallas_layers \
             --early-release --steps 20 --top 12 --drop-outputs --results "$out/profiles.md"
         ;;
-    R)  # after Q: the output projection, the GeGLU and the MLP's second product as one kernel
-        # of three phases (decode_gemms.output_mlp), each phase's programs loading their first
-        # weights before they wait for the phase before. The first step compiles cold (part Q's
-        # first overran 60 s); a chained step that hangs stops at its limit.
-        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        for round in 1 2; do
-            step "default_$round" 150 bench_rolling.py --layout serving --attention pallas_layers \
-                --rows rolling_step,rolling_step_table --repeats 300 --label "round $round" \
-                --results "$out/steps.md"
-            step "chained_$round" 90 bench_rolling.py --layout serving --attention pallas_layers \
-                --chain-output-mlp --rows rolling_step,rolling_step_table --repeats 300 --label "round $round" \
-                --results "$out/steps.md"
-        done
-        step chained_early_release 60 bench_rolling.py --layout serving --attention pallas_layers \
-            --chain-output-mlp --early-release --rows rolling_step,rolling_step_table --repeats 300 \
-            --results "$out/steps.md"
-        step profile 40 profile_rolling.py --layout serving --attention pallas_layers \
-            --steps 20 --top 12 --drop-outputs --results "$out/profiles.md"
-        step profile_chained 40 profile_rolling.py --layout serving --attention pallas_layers \
-            --chain-output-mlp --steps 20 --top 12 --drop-outputs --results "$out/profiles.md"
-        ;;
-    S)  # after R: chained, 1.12x slower under LAYER_TILINGS, whose GeGLU programs' pipeline
-        # buffers leave room for one program an SM: the 320 programs of the three phases then
-        # run in waves, the later phases' programs starting only as earlier ones exit. Tilings
-        # with block_k 128 and two stages hold a fraction of that.
-        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        small=out=32x128s2k2,gate_up=32x128s2,down=32x128s2k4
-        step default 150 bench_rolling.py --layout serving --attention pallas_layers \
-            --rows rolling_step,rolling_step_table --repeats 300 --results "$out/steps.md"
-        step chained_small 60 bench_rolling.py --layout serving --attention pallas_layers \
-            --chain-output-mlp --layer-tilings "$small" --rows rolling_step,rolling_step_table \
-            --repeats 300 --results "$out/steps.md"
-        step small 60 bench_rolling.py --layout serving --attention pallas_layers \
-            --layer-tilings "$small" --rows rolling_step,rolling_step_table --repeats 300 \
-            --results "$out/steps.md"
-        step chained_two_stages 60 bench_rolling.py --layout serving --attention pallas_layers \
-            --chain-output-mlp --layer-tilings out=32x256s2k2,gate_up=32x256s2,down=32x256s2k4 \
-            --rows rolling_step,rolling_step_table --repeats 300 --results "$out/steps.md"
-        step chained_small_three_stages 60 bench_rolling.py --layout serving --attention pallas_layers \
-            --chain-output-mlp --layer-tilings out=32x128k2,gate_up=32x128,down=32x128k4 \
-            --rows rolling_step,rolling_step_table --repeats 300 --results "$out/steps.md"
-        step profile_chained_small 40 profile_rolling.py --layout serving --attention pallas_layers \
-            --chain-output-mlp --layer-tilings "$small" --steps 20 --top 12 --drop-outputs \
-            --results "$out/profiles.md"
-        ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
@@ -357,7 +308,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, E, F, G, H, I, J, K, L, M, N, O, P, Q, R or S, got $part" >&2
+        echo "part must be A, B, C, E, F, G, H, I, J, K, L, M, N, O, P or Q, got $part" >&2
         exit 2
         ;;
 esac

@@ -10,9 +10,9 @@ import pytest
 from flax import nnx
 
 from ravel_jax.config import fixture_config
-from ravel_jax.models import decode_gemms, gemma
+from ravel_jax.models import gemma
 from ravel_jax.models.decode_attention import decode_attention, decode_attention_qkv
-from ravel_jax.models.decode_gemms import Rope, Tiling, matmul_residual, norm_matmul, output_mlp, split_counters
+from ravel_jax.models.decode_gemms import Rope, Tiling, matmul_residual, norm_matmul, split_counters
 from ravel_jax.models.gemma import apply_rope, rms_normalize
 from ravel_jax.observation import Observation
 from ravel_jax.models.serving import set_attention, to_serving_layout
@@ -169,48 +169,6 @@ def test_split_k_needs_counters_and_shrinks_to_whole_steps():
     assert Tiling.parse("16x512s4w2k8") == Tiling(16, 512, num_warps=2, num_stages=4, splits=8)
 
 
-def output_mlp_operands(rows, seed=3):
-    keys = jax.random.split(jax.random.key(seed), 6)
-    x, modulation, gate_up, _ = operands(rows, 2 * INNER, seed)
-    ffw = (0.3 * jax.random.normal(keys[0], modulation.shape)).astype(x.dtype)
-    encoded = jax.random.normal(keys[1], (rows, 2 * WIDTH))
-    out_w = jax.random.normal(keys[2], (LAYERS, 2 * WIDTH, WIDTH)) / 8
-    linear = jax.random.normal(keys[3], (LAYERS, INNER, WIDTH)) / 8
-    return encoded, out_w, x, modulation, gate_up, linear, ffw
-
-
-@pytest.mark.parametrize("rows", [10, 20])
-@pytest.mark.parametrize("splits", [(1, 1, 1), (2, 2, 4)])  # whole products; every phase split
-def test_output_mlp_is_the_three_kernels_chained(rows, splits):
-    """One kernel of three phases (the output projection, the normed GeGLU, the MLP's second
-    product) makes what the three kernels make, to the bit (the same tiles summed in the same
-    order), and leaves its counters zeroed for the next call."""
-    encoded, out_w, x, modulation, gate_up, linear, ffw = output_mlp_operands(rows)
-    tilings = {name: Tiling(16, 16, splits=s) for name, s in zip(("out", "gate_up", "down"), splits)}
-    counters = split_counters(256)
-    kernels = dict(counters=counters, interpret=True)
-    attended, _ = matmul_residual(encoded, out_w, x, modulation, 1, tiling=tilings["out"], **kernels)
-    hidden, _ = norm_matmul(attended, ffw, gate_up, 1, geglu=True, tiling=tilings["gate_up"], **kernels)
-    expected, _ = matmul_residual(hidden, linear, attended, ffw, 1, tiling=tilings["down"], **kernels)
-    got, counters = output_mlp(encoded, out_w, x, modulation, gate_up, linear, ffw, 1, tilings=tilings, **kernels)
-    assert float(jnp.max(jnp.abs(got - x))) > 0.5  # the layer moved the stream
-    np.testing.assert_array_equal(got, expected)
-    np.testing.assert_array_equal(counters, 0)
-
-
-def test_output_mlp_names_what_it_cannot_chain():
-    encoded, out_w, x, modulation, gate_up, linear, ffw = output_mlp_operands(10)
-    run = lambda **kw: output_mlp(  # noqa: E731
-        kw.pop("encoded", encoded), out_w, x, modulation, gate_up, linear, ffw, 0, interpret=True, **kw
-    )
-    with pytest.raises(ValueError, match="warps and stages must agree, found \\[\\(4, 3\\), \\(8, 3\\), \\(4, 3\\)\\]"):
-        run(counters=split_counters(), tilings={"gate_up": Tiling(16, 16, num_warps=8)})
-    with pytest.raises(ValueError, match="counters must be int32 \\[T\\] with T >= 12, found int32 \\(11,\\)"):
-        run(counters=split_counters(11), tilings={"out": Tiling(16, 16, splits=2), "down": Tiling(16, 16)})
-    with pytest.raises(ValueError, match=r"output_mlp: encoded \[M, NH\], out_w \[L, NH, D\], x \[M, D\] and linear"):
-        run(counters=split_counters(), encoded=encoded[:9])
-
-
 def wide_heads_config():
     """The fixture config with heads of 32 (pallas_layers pairs 16 columns half a head apart)."""
     config = fixture_config(dtype="float32")
@@ -304,20 +262,6 @@ def test_pallas_layers_with_split_k_products_match_xla(models, monkeypatch):
     model, fused = models
     np.testing.assert_allclose(cached_outputs(fused, True), cached_outputs(model, True), rtol=1e-4, atol=1e-4)
     assert used == [4, 8, 2, 4]  # the layer body, traced once
-
-
-def test_pallas_layers_with_the_output_and_mlp_chained_match_xla(models, monkeypatch):
-    """CHAIN_OUTPUT_MLP: each layer's output projection and MLP as one kernel of three phases,
-    split-K among them; the cached call still agrees with the XLA layers."""
-    monkeypatch.setattr(decode_gemms, "CHAIN_OUTPUT_MLP", True)
-    for product, splits in {"out": 8, "gate_up": 2, "down": 4}.items():
-        monkeypatch.setitem(gemma.LAYER_TILINGS, product, Tiling(16, 16, splits=splits))
-    chained = []
-    kernel = gemma.output_mlp
-    monkeypatch.setattr(gemma, "output_mlp", lambda *args, **kwargs: chained.append(1) or kernel(*args, **kwargs))
-    model, fused = models
-    np.testing.assert_allclose(cached_outputs(fused, True), cached_outputs(model, True), rtol=1e-4, atol=1e-4)
-    assert chained == [1]  # the layer body, traced once
 
 
 def test_pallas_layers_rolling_updates_from_a_modulation_table_match_xla(random_model):

@@ -67,13 +67,13 @@ def _block(size: int, limit: int, what: str) -> int:
     return block
 
 
-def _tile(ref, row0, m: int, start, size: int, *, layer=None, dtype=jnp.float32, volatile=False) -> Array:
+def _tile(ref, row0, m: int, start, size: int, *, layer=None, dtype=jnp.float32) -> Array:
     """Rows [row0, row0 + 16) of ref[:, start:start + size] (ref [M, C]; or [L, M, C], of
-    `layer`) in `dtype` (None: ref's); rows >= m read as 0; volatile: past L1 (`_Phase`)."""
+    `layer`) in `dtype` (None: ref's); rows >= m read as 0."""
     valid = (row0 + jnp.arange(ROWS) < m)[:, None]
     index = (pl.ds(row0, ROWS), pl.ds(start, size))
     block = ref.at[index] if layer is None else ref.at[(layer, *index)]
-    tile = plgpu.load(block, mask=valid, other=0, volatile=volatile)
+    tile = plgpu.load(block, mask=valid, other=0)
     return tile if dtype is None else tile.astype(dtype)
 
 
@@ -123,12 +123,6 @@ LAYER_TILINGS = {
 }
 
 
-# Whether `gemma.Layers.cached_layer` runs the output projection and the MLP as one chained
-# kernel (`output_mlp`) instead of three; read when the layers are traced (the benchmarks'
-# --chain-output-mlp), off until the step is measured faster with it.
-CHAIN_OUTPUT_MLP = False
-
-
 def parse_layer_tilings(text: str) -> dict[str, Tiling]:
     """'qkv=32x256k4,down=16x256k8' -> {"qkv": Tiling(32, 256, splits=4), "down": ...}."""
     tilings = {}
@@ -151,98 +145,55 @@ class Rope(NamedTuple):
     k_heads: int
 
 
-def _weight_tile(w_ref, layer, inner, columns, transposed: bool) -> Array:
-    """The layer's weight tile at rows `inner` and columns `columns` of w_ref [L, K, N], or of
-    its transpose [L, N, K] (each tile row then a contiguous run of K), as stored."""
-    return w_ref[layer, columns, inner] if transposed else w_ref[layer, inner, columns]
-
-
-def _dot_weight(a: Array, tile: Array, transposed: bool) -> Array:
-    """a [16, block_k] @ a `_weight_tile`, cast to a's dtype on chip."""
-    return plgpu.dot(a, tile.astype(a.dtype), trans_b=transposed)
-
-
-class _Ids(NamedTuple):
-    """The tile a program makes: its row block, column block and split-K share (traced
-    scalars), of `column_blocks` column blocks a row block."""
-
-    row_block: Array
-    column_block: Array
-    share: Array
-    column_blocks: object
-
-
-def _program_ids(interpret: bool) -> _Ids:
-    """A standalone kernel's tile: grid (row blocks, column blocks, splits)."""
-    row_block = release_dependents(pl.program_id(0), interpret=interpret)
-    return _Ids(row_block, pl.program_id(1), pl.program_id(2), pl.num_programs(1))
+def _weight_product(a: Array, w_ref, layer, inner, columns, transposed: bool) -> Array:
+    """a [16, block_k] @ the layer's weight tile at rows `inner` and columns `columns`, of
+    w_ref [L, K, N], or of its transpose [L, N, K] (each tile row then a contiguous run of K)."""
+    if transposed:
+        return plgpu.dot(a, w_ref[layer, columns, inner].astype(a.dtype), trans_b=True)
+    return plgpu.dot(a, w_ref[layer, inner, columns].astype(a.dtype))
 
 
 class _Split(NamedTuple):
     """A program's share of a split-K product (static but for the refs): `splits` programs
-    per output tile; partial_ref [S, R, C] float32 (R the rows rounded up to 16), counter_ref
-    [T] int32 (0 between calls), whose entry counter_offset + t counts tile t's arrivals."""
+    per output tile, program_id(2) this one's; partial_ref [S, R, C] float32 (R the rows
+    rounded up to 16), counter_ref [T] int32 (one per output tile, 0 between calls)."""
 
     splits: int
     interpret: bool
     partial_ref: object = None
     counter_ref: object = None
-    counter_offset: int = 0
 
 
-class _Phase(NamedTuple):
-    """How a tile body runs within its kernel. Standalone (the default), it reads its operands
-    as loaded. As a phase of a chained kernel (`output_mlp`), its activations are written by
-    the phases before in the same kernel: `volatile` loads them past L1 (which is not coherent
-    between programs), `ready()` waits for the phase before, and `done()` tells the next phase
-    that this tile is stored. Step 0's weight tiles and modulations (which no phase writes)
-    are loaded before `ready`, so their latency passes during the wait."""
-
-    volatile: bool = False
-    ready: object = None
-    done: object = None
-
-
-STANDALONE = _Phase()
-
-
-def _steps(split: _Split, ids: _Ids, steps: int):
+def _steps(split: _Split, steps: int):
     """(first step, steps) of this program's share of the inner dimension's `steps`."""
     share = steps // split.splits
-    return (ids.share * share if split.splits > 1 else 0), share
+    return (pl.program_id(2) * share if split.splits > 1 else 0), share
 
 
-def _barrier(interpret: bool) -> None:
-    """The program's threads wait for each other (their stores made before its next atomic);
-    the interpreter runs programs one after another and has none to run."""
-    if not interpret:
-        plgpu.debug_barrier()
-
-
-def _finish(split: _Split, ids: _Ids, acc, starts, epilogue, phase: _Phase) -> None:
+def _finish(split: _Split, acc, starts, epilogue) -> None:
     """Hands the tile's sums to `epilogue` (which stores them): this program's `acc` (one
     [16, block_n] per column start in `starts`) when it made the whole inner dimension; with
     split-K, every program stores its partial sums and takes a ticket from the counter of its
-    tile, and the last to arrive adds the S partials in the order of their splits (so the sum
-    does not depend on which program came last), runs the epilogue and takes the S tickets
-    back (the counter is 0 again). Whoever ran the epilogue then calls `phase.done`.
+    tile (row block program_id(0), column block program_id(1)), and the last to arrive adds
+    the S partials in the order of their splits (so the sum does not depend on which program
+    came last), runs the epilogue and takes the S tickets back (the counter is 0 again).
 
     The partials reach the last program through L2: each program's stores, then a barrier of
     its threads, then its counter increment (an acquire-release atomic at GPU scope); the last
     program reads them with volatile loads, which L1 does not serve (jax 0.11.2's Triton
-    lowering rejects both spellings of the .cg cache modifier).
+    lowering rejects both spellings of the .cg cache modifier). The interpreter runs programs
+    one after another and has no barrier to run.
     """
-    done = phase.done or (lambda: None)
     if split.splits == 1:
         epilogue(acc)
-        done()
         return
-    rows = pl.ds(ids.row_block * ROWS, ROWS)
-    tile = split.counter_offset + ids.row_block * ids.column_blocks + ids.column_block
+    rows = pl.ds(pl.program_id(0) * ROWS, ROWS)
+    tile = pl.program_id(0) * pl.num_programs(1) + pl.program_id(1)
     block_n = acc[0].shape[1]
     for a, first in zip(acc, starts):
-        split.partial_ref[ids.share, rows, pl.ds(first, block_n)] = a
-    _barrier(split.interpret)
+        split.partial_ref[pl.program_id(2), rows, pl.ds(first, block_n)] = a
+    if not split.interpret:
+        plgpu.debug_barrier()
     arrived = plgpu.atomic_add(split.counter_ref, (tile,), jnp.ones((), jnp.int32))
 
     @pl.when(arrived == split.splits - 1)
@@ -256,7 +207,6 @@ def _finish(split: _Split, ids: _Ids, acc, starts, epilogue, phase: _Phase) -> N
 
         epilogue(tuple(total(first) for first in starts))
         plgpu.atomic_add(split.counter_ref, (tile,), jnp.full((), -split.splits, jnp.int32))
-        done()
 
 
 def _split_refs(split: _Split, refs) -> tuple[_Split, list]:
@@ -268,33 +218,32 @@ def _split_refs(split: _Split, refs) -> tuple[_Split, list]:
     return split._replace(partial_ref=partial_ref, counter_ref=counter_ref), [*rest, out_ref]
 
 
-def _accumulate(step, share: int, starts, block_n: int, first_inputs):
-    """fori_loop of `step(s, acc, loaded=None)` over the share's steps from zero sums; with
-    `first_inputs` (step 0's operands, loaded early) step 0 runs before the loop on them."""
-    zeros = tuple(jnp.zeros((ROWS, block_n), jnp.float32) for _ in starts)
-    if first_inputs is None:
-        return jax.lax.fori_loop(0, share, step, zeros)
-    return jax.lax.fori_loop(1, share, step, step(0, zeros, first_inputs))
-
-
-def _norm_matmul_tile(
-    ids: _Ids, phase: _Phase, layer, x_ref, mod_ref, w_ref, positions_ref, out_ref, split: _Split,
-    *, block_n, block_k, epilogue, rope, transposed,
+def _norm_matmul_kernel(
+    layer_ref, x_ref, mod_ref, w_ref, *refs, block_n, block_k, epilogue, rope, transposed, split
 ):
-    """One tile of `norm_matmul`: rows [16 i, 16 i + 16) by output column block j (ids).
+    """One program: rows [16 i, 16 i + 16) by output column block j.
 
-    x_ref [M, D]; mod_ref [L, M, 3D]; w_ref [L, D, C] (transposed: [L, C, D]); with RoPE
-    positions_ref [[M] int32], else []; out_ref [M, N].
+    layer_ref [1] int32; x_ref [M, D]; mod_ref [L, M, 3D]; w_ref [L, D, C] (transposed:
+    [L, C, D]); with RoPE a positions_ref [M] int32; out_ref [M, N]; with split-K, `_Split`'s
+    refs around out_ref.
     Columns made per program, by `epilogue`:
       "plain": [block_n j, block_n j + block_n) of C = N;
       "geglu": block j of the gate half and of the up half of C = 2N, out = gelu(gate) * up;
       "rope": block j of the pairs (c, c + H / 2) within each head's H columns, C = N, each
         pair rotated by its row's position (`gemma.apply_rope`) where the head is q or k.
     """
-    j = ids.column_block
+    split, refs = _split_refs(split, refs)
+    *positions_ref, out_ref = refs
+    row0, j = release_dependents(pl.program_id(0), interpret=split.interpret) * ROWS, pl.program_id(1)
+    layer = layer_ref[0]
     m, width = x_ref.shape
     steps = width // block_k
-    first_step, share = _steps(split, ids, steps)
+    first_step, share = _steps(split, steps)
+    # The row's squares from all of x's blocks, loaded together (as stored) before any is
+    # squared: a loop over them waited on each load in turn, four round trips to L2 at pi0.5.
+    blocks = [_tile(x_ref, row0, m, s * block_k, block_k, dtype=None) for s in range(steps)]
+    squares = functools.reduce(jnp.add, (jnp.sum(jnp.square(x.astype(jnp.float32)), axis=1) for x in blocks))
+    inverse_rms = jax.lax.rsqrt(squares / width + RMS_EPS)[:, None]
     if epilogue == "plain":
         starts = (j * block_n,)
     elif epilogue == "geglu":
@@ -303,36 +252,23 @@ def _norm_matmul_tile(
         half = rope.head_dim // 2
         head, within = j // (half // block_n), (j % (half // block_n)) * block_n
         starts = (head * rope.head_dim + within, head * rope.head_dim + within + half)
-
-    row0 = ids.row_block * ROWS
-
-    def inputs(s):  # step s's operands that no phase of a chained kernel writes
-        start = (first_step + s) * block_k
-        scale = _tile(mod_ref, row0, m, start, block_k, layer=layer)
-        shift = _tile(mod_ref, row0, m, width + start, block_k, layer=layer)
-        inner = pl.ds(start, block_k)
-        return scale, shift, *(_weight_tile(w_ref, layer, inner, pl.ds(first, block_n), transposed) for first in starts)
-
-    first_inputs = None if phase.ready is None else inputs(0)
-    if phase.ready is not None:
-        phase.ready()
-    # The row's squares from all of x's blocks, loaded together (as stored) before any is
-    # squared: a loop over them waited on each load in turn, four round trips to L2 at pi0.5.
-    blocks = [_tile(x_ref, row0, m, s * block_k, block_k, dtype=None, volatile=phase.volatile) for s in range(steps)]
-    squares = functools.reduce(jnp.add, (jnp.sum(jnp.square(x.astype(jnp.float32)), axis=1) for x in blocks))
-    inverse_rms = jax.lax.rsqrt(squares / width + RMS_EPS)[:, None]
-    if epilogue == "rope":
         valid = row0 + jnp.arange(ROWS) < m
         # Loaded before the products, so that the epilogue does not wait on it.
         positions = plgpu.load(positions_ref[0].at[pl.ds(row0, ROWS)], mask=valid, other=0)
 
-    def step(s, acc, loaded=None):
-        scale, shift, *tiles = inputs(s) if loaded is None else loaded
-        x = _tile(x_ref, row0, m, (first_step + s) * block_k, block_k, volatile=phase.volatile)
-        y = (x * inverse_rms * (1 + scale) + shift).astype(x_ref.dtype)
-        return tuple(a + _dot_weight(y, tile, transposed) for a, tile in zip(acc, tiles))
+    def step(s, acc):
+        start = (first_step + s) * block_k
+        scale = _tile(mod_ref, row0, m, start, block_k, layer=layer)
+        shift = _tile(mod_ref, row0, m, width + start, block_k, layer=layer)
+        y = (_tile(x_ref, row0, m, start, block_k) * inverse_rms * (1 + scale) + shift).astype(x_ref.dtype)
+        inner = pl.ds(start, block_k)
+        return tuple(
+            a + _weight_product(y, w_ref, layer, inner, pl.ds(first, block_n), transposed)
+            for a, first in zip(acc, starts)
+        )
 
-    acc = _accumulate(step, share, starts, block_n, first_inputs)
+    zeros = tuple(jnp.zeros((ROWS, block_n), jnp.float32) for _ in starts)
+    acc = jax.lax.fori_loop(0, share, step, zeros)
 
     def finish(acc):
         if epilogue == "plain":
@@ -353,69 +289,39 @@ def _norm_matmul_tile(
             pl.when((head >= rope.q_heads) & (head < rope.q_heads + rope.k_heads))(lambda: store(*rotated))
             pl.when(head >= rope.q_heads + rope.k_heads)(lambda: store(*acc))
 
-    _finish(split, ids, acc, starts, finish, phase)
+    _finish(split, acc, starts, finish)
 
 
-def _norm_matmul_kernel(layer_ref, x_ref, mod_ref, w_ref, *refs, split, **static):
-    """A standalone `norm_matmul`: grid (row blocks, column blocks, splits).
+def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, block_n, block_k, transposed, split):
+    """One program: rows [16 i, 16 i + 16) by columns [block_n j, block_n j + block_n).
 
-    layer_ref [1] int32; x_ref, mod_ref, w_ref as `_norm_matmul_tile`; with RoPE a
-    positions_ref [M] int32; out_ref [M, N]; with split-K, `_Split`'s refs around out_ref.
+    layer_ref [1] int32; h_ref [M, F]; w_ref [L, F, D] (transposed: [L, D, F]); x_ref [M, D];
+    mod_ref [L, M, 3D] (the gate is its last D columns); out_ref [M, D]; with split-K,
+    `_Split`'s refs around out_ref.
     """
-    split, refs = _split_refs(split, refs)
-    *positions_ref, out_ref = refs
-    ids = _program_ids(split.interpret)
-    _norm_matmul_tile(ids, STANDALONE, layer_ref[0], x_ref, mod_ref, w_ref, positions_ref, out_ref, split, **static)
-
-
-def _matmul_residual_tile(
-    ids: _Ids, phase: _Phase, layer, h_ref, w_ref, x_ref, mod_ref, out_ref, split: _Split, *, block_n, block_k,
-    transposed,
-):
-    """One tile of `matmul_residual`: rows [16 i, 16 i + 16) by columns [block_n j, block_n j
-    + block_n) (ids).
-
-    h_ref [M, F]; w_ref [L, F, D] (transposed: [L, D, F]); x_ref [M, D]; mod_ref [L, M, 3D]
-    (the gate is its last D columns); out_ref [M, D].
-    """
+    split, (out_ref,) = _split_refs(split, refs)
+    row0, j = release_dependents(pl.program_id(0), interpret=split.interpret) * ROWS, pl.program_id(1)
+    layer = layer_ref[0]
     m, inner = h_ref.shape
     width = x_ref.shape[1]
-    first_step, share = _steps(split, ids, inner // block_k)
-    columns = ids.column_block * block_n
+    first_step, share = _steps(split, inner // block_k)
 
-    def inputs(s):  # step s's weight tile (which no phase of a chained kernel writes)
-        return _weight_tile(w_ref, layer, pl.ds((first_step + s) * block_k, block_k), pl.ds(columns, block_n), transposed)
-
-    first_inputs = None if phase.ready is None else inputs(0)
-    row0 = ids.row_block * ROWS
+    columns = j * block_n
     # The epilogue's operands, loaded before the products so that it does not wait on them.
     gate = _tile(mod_ref, row0, m, 2 * width + columns, block_n, layer=layer)
-    if phase.ready is not None:
-        phase.ready()
-    residual = _tile(x_ref, row0, m, columns, block_n, volatile=phase.volatile)
+    residual = _tile(x_ref, row0, m, columns, block_n)
 
-    def step(s, acc, loaded=None):
-        h = _tile(h_ref, row0, m, (first_step + s) * block_k, block_k, volatile=phase.volatile).astype(x_ref.dtype)
-        tile = inputs(s) if loaded is None else loaded
-        return (acc[0] + _dot_weight(h, tile, transposed),)
+    def step(s, acc):
+        start = (first_step + s) * block_k
+        h = _tile(h_ref, row0, m, start, block_k).astype(x_ref.dtype)
+        return acc + _weight_product(h, w_ref, layer, pl.ds(start, block_k), pl.ds(columns, block_n), transposed)
 
-    acc = _accumulate(step, share, (columns,), block_n, first_inputs)
+    acc = jax.lax.fori_loop(0, share, step, jnp.zeros((ROWS, block_n), jnp.float32))
 
     def finish(acc):
         _store_tile(out_ref, row0, m, columns, residual + gate * acc[0])
 
-    _finish(split, ids, acc, (columns,), finish, phase)
-
-
-def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, split, **static):
-    """A standalone `matmul_residual`: grid (row blocks, column blocks, splits).
-
-    layer_ref [1] int32; h_ref, w_ref, x_ref, mod_ref as `_matmul_residual_tile`; out_ref
-    [M, D]; with split-K, `_Split`'s refs around out_ref.
-    """
-    split, (out_ref,) = _split_refs(split, refs)
-    ids = _program_ids(split.interpret)
-    _matmul_residual_tile(ids, STANDALONE, layer_ref[0], h_ref, w_ref, x_ref, mod_ref, out_ref, split, **static)
+    _finish(split, (acc,), (columns,), finish)
 
 
 def _check(name: str, x: Array, modulation: Array, w: Array, inner: int, width: int, transposed: bool) -> int:
@@ -563,187 +469,3 @@ def matmul_residual(
         (_row_blocks(rows), width // block_n), tiling, h.shape[1] // block_k, width, counters, interpret,
         "matmul_residual",
     )
-
-
-# The chained kernel's counters (`output_mlp`): its programs' ticket, each phase's finished
-# tiles, then each split-K phase's tile counters.
-_TICKET = 0
-_FINISHED = 1
-_TILE_COUNTERS = 8
-
-
-class _Plan(NamedTuple):
-    """One phase of a chained kernel: its grid (row blocks, column blocks, splits), its
-    first ticket and where its tile counters start."""
-
-    grid: tuple[int, int, int]
-    first: int
-    counter_offset: int
-
-    @property
-    def programs(self) -> int:
-        return math.prod(self.grid)
-
-    @property
-    def tiles(self) -> int:
-        return self.grid[0] * self.grid[1]
-
-
-def _spin_until(counter_ref, index: int, target: int) -> None:
-    """Waits until counter_ref[index] >= target, reading it with acquire-release atomics (each
-    a no-op add, which neither the compiler drops nor the loads after it pass)."""
-    def unmet(carry):
-        return carry[0] < target
-
-    def read(carry):
-        _, at, zero = carry
-        return plgpu.atomic_add(counter_ref, (at,), zero), at, zero
-
-    # Index and increment ride in the carry: as constants of the body they would break the
-    # interpreter's discharge of the loop.
-    jax.lax.while_loop(unmet, read, (jnp.int32(0), jnp.int32(index), jnp.zeros((), jnp.int32)))
-
-
-def _chain(ticket, counter_ref, plans, bodies, partial_refs, interpret: bool) -> None:
-    """Runs the phase whose tickets hold `ticket`: phase p's tile body, on the tile its ticket
-    names (split fastest, then column block), once every tile of phase p - 1 is stored. The
-    program that stores the last phase's last tile zeroes the ticket and the phases' counters
-    (every program has taken its ticket by then, and every wait is past)."""
-    last = len(plans) - 1
-
-    def finished(p):
-        def done():
-            _barrier(interpret)
-            count = plgpu.atomic_add(counter_ref, (jnp.int32(_FINISHED + p),), jnp.ones((), jnp.int32))
-            if p == last:
-                @pl.when(count == plans[p].tiles - 1)
-                def _reset():  # each counter's final value taken back
-                    totals = [(_TICKET, sum(plan.programs for plan in plans))]
-                    totals += [(_FINISHED + q, plan.tiles) for q, plan in enumerate(plans)]
-                    for index, total in totals:
-                        plgpu.atomic_add(counter_ref, (jnp.int32(index),), jnp.full((), -total, jnp.int32))
-        return done
-
-    def ready(p):
-        return lambda: _spin_until(counter_ref, _FINISHED + p - 1, plans[p - 1].tiles)
-
-    for p, (plan, body, partial_ref) in enumerate(zip(plans, bodies, partial_refs)):
-        _, columns, splits = plan.grid
-
-        @pl.when((ticket >= plan.first) & (ticket < plan.first + plan.programs))
-        def _phase():
-            tile, share = divmod(ticket - plan.first, splits)
-            ids = _Ids(tile // columns, tile % columns, share, columns)
-            phase = _Phase(volatile=p > 0, ready=ready(p) if p > 0 else None, done=finished(p))
-            body(ids, phase, _Split(splits, interpret, partial_ref, counter_ref, plan.counter_offset))
-
-
-def _output_mlp_kernel(
-    layer_ref, encoded_ref, out_w_ref, x_ref, attention_mod_ref, gate_up_ref, linear_ref, ffw_mod_ref,
-    _counters_in, attended_ref, hidden_ref, out_ref, *partials_and_counters, plans, statics, interpret,
-):
-    """The three phases of `output_mlp`, one program a ticket.
-
-    layer_ref [1] int32; encoded_ref [M, NH]; out_w_ref [L, NH, D]; x_ref [M, D];
-    attention_mod_ref, ffw_mod_ref [L, M, 3D]; gate_up_ref [L, D, 2F]; linear_ref [L, F, D];
-    attended_ref [M, D] (x after attention), hidden_ref [M, F], out_ref [M, D]; then each
-    phase's split-K partials [S, R, C] float32 and the counters.
-    """
-    *partial_refs, counter_ref = partials_and_counters
-    layer = layer_ref[0]
-    ticket = plgpu.atomic_add(counter_ref, (jnp.int32(_TICKET),), jnp.ones((), jnp.int32))
-    ticket = release_dependents(ticket, interpret=interpret)
-    output, gate_up, down = statics
-    bodies = (
-        lambda ids, phase, split: _matmul_residual_tile(
-            ids, phase, layer, encoded_ref, out_w_ref, x_ref, attention_mod_ref, attended_ref, split, **output
-        ),
-        lambda ids, phase, split: _norm_matmul_tile(
-            ids, phase, layer, attended_ref, ffw_mod_ref, gate_up_ref, [], hidden_ref, split, **gate_up
-        ),
-        lambda ids, phase, split: _matmul_residual_tile(
-            ids, phase, layer, hidden_ref, linear_ref, attended_ref, ffw_mod_ref, out_ref, split, **down
-        ),
-    )
-    _chain(ticket, counter_ref, plans, bodies, partial_refs, interpret)
-
-
-def output_mlp(
-    encoded: Array, out_w: Array, x: Array, attention_modulation: Array, gate_up: Array, linear: Array,
-    ffw_modulation: Array, layer: Array | int, *, counters: Array, tilings: dict[str, Tiling] | None = None,
-    interpret: bool = False,
-) -> tuple[Array, Array]:
-    """The rest of a layer after its attention, as one kernel of three phases:
-    `matmul_residual(encoded, out_w, x, attention_modulation)`, then the normed GeGLU of that
-    by gate_up (`norm_matmul`), then `matmul_residual` of the hidden rows by linear onto it.
-
-    The kernel's programs take tickets in the order they start; tickets [0, P0) make the output
-    projection's tiles, the next P1 the GeGLU's, the last P2 the MLP's second product's. A
-    program of a later phase loads its first weight tiles, then waits until every tile of the
-    phase before it is stored (which only earlier tickets, all started, make: nothing waits on
-    a program that may not run). The phases between kernels are what this saves: their
-    launches, and the first weight loads after each wait. The interpreter runs the tickets in
-    order, each phase after the one before.
-
-    Args:
-      encoded: [M, NH], the attention's rows; out_w: [L, NH, D]; x: [M, D], the residual
-        stream; attention_modulation, ffw_modulation: [L, M, 3D] (`norm_matmul`);
-        gate_up: [L, D, 2F] ([gate | up]); linear: [L, F, D]; layer: as `norm_matmul`.
-      counters: `split_counters()` (or what the last product gave back).
-      tilings: the phases' tilings by LAYER_TILINGS' names "out", "gate_up" and "down"
-        (default LAYER_TILINGS'); their warps and stages must agree (one kernel).
-      interpret: run in Pallas's interpreter.
-
-    Returns:
-      ([M, D] the layer's output in x's dtype, the counters, zeroed again).
-    """
-    tilings = {**LAYER_TILINGS, **(tilings or {})}
-    rows, width = x.shape
-    heads_width = encoded.shape[-1]
-    _check("output_mlp (output)", x, attention_modulation, out_w, heads_width, width, False)
-    hidden_width = _check("output_mlp (gate_up)", x, ffw_modulation, gate_up, width, width, False) // 2
-    _check("output_mlp (down)", x, ffw_modulation, linear, hidden_width, width, False)
-    if encoded.shape[0] != rows or out_w.shape[-1] != width or linear.shape[-1] != width:
-        raise ValueError(
-            f"output_mlp: encoded [M, NH], out_w [L, NH, D], x [M, D] and linear [L, F, D] disagree: "
-            f"{encoded.shape}, {out_w.shape}, {x.shape}, {linear.shape}"
-        )
-    used = [tilings[name] for name in ("out", "gate_up", "down")]
-    if len({(t.num_warps, t.num_stages) for t in used}) > 1:
-        raise ValueError(
-            f"output_mlp: one kernel runs the three products, so their tilings' warps and stages must "
-            f"agree, found {[(t.num_warps, t.num_stages) for t in used]}"
-        )
-    row_blocks = _row_blocks(rows)
-    products = (  # (inner dimension, output columns, weight columns) of each phase
-        (heads_width, width, width), (width, hidden_width, 2 * hidden_width), (hidden_width, width, width),
-    )
-    plans, statics, partials, first, offset = [], [], [], 0, _TILE_COUNTERS
-    for (inner, columns, weight_columns), tiling, what in zip(products, used, ("output", "gate_up", "down")):
-        block_n = _block(columns, tiling.block_n, f"output_mlp ({what}): output columns")
-        block_k = _block(inner, tiling.block_k, f"output_mlp ({what}): inner dimension")
-        if tiling.splits < 1:
-            raise ValueError(f"output_mlp ({what}): splits must be at least 1, got {tiling.splits}")
-        splits = math.gcd(tiling.splits, inner // block_k)
-        plan = _Plan((row_blocks, columns // block_n, splits), first, offset)
-        plans.append(plan)
-        statics.append(dict(block_n=block_n, block_k=block_k, transposed=False))
-        partials.append(jax.ShapeDtypeStruct((splits, row_blocks * ROWS, weight_columns), jnp.float32))
-        first += plan.programs
-        offset += plan.tiles if splits > 1 else 0
-    statics[1].update(epilogue="geglu", rope=None)
-    if counters.ndim != 1 or counters.dtype != jnp.int32 or counters.shape[0] < offset:
-        raise ValueError(
-            f"output_mlp: counters must be int32 [T] with T >= {offset}, found {counters.dtype} {counters.shape}"
-        )
-    kernel = functools.partial(_output_mlp_kernel, plans=tuple(plans), statics=tuple(statics), interpret=interpret)
-    operands = (_layer(layer), encoded, out_w, x, attention_modulation, gate_up, linear, ffw_modulation, counters)
-    out_shape = (
-        jax.ShapeDtypeStruct((rows, width), x.dtype), jax.ShapeDtypeStruct((rows, hidden_width), x.dtype),
-        jax.ShapeDtypeStruct((rows, width), x.dtype), *partials, jax.ShapeDtypeStruct(counters.shape, counters.dtype),
-    )
-    _, _, out, *_, counters = pl.pallas_call(
-        kernel, out_shape=out_shape, grid=(first,), input_output_aliases={len(operands) - 1: len(out_shape) - 1},
-        compiler_params=used[0].compiler_params(), interpret=interpret, name="output_mlp",
-    )(*operands)
-    return out, counters

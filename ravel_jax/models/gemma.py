@@ -29,9 +29,8 @@ from flax import nnx
 
 from ravel_jax.config import GemmaConfig
 from ravel_jax.models.decode_attention import MASK_VALUE, decode_attention, decode_attention_qkv
-from ravel_jax.models import decode_gemms
 from ravel_jax.models.decode_gemms import (
-    LAYER_TILINGS, RMS_EPS, ROPE_MAX_WAVELENGTH, Rope, matmul_residual, norm_matmul, output_mlp, split_counters,
+    LAYER_TILINGS, RMS_EPS, ROPE_MAX_WAVELENGTH, Rope, matmul_residual, norm_matmul, split_counters,
 )
 from ravel_jax.models.linear import Dense, lecun_normal, zeros
 from ravel_jax.models.scan import scan_layer_range, scan_layers
@@ -402,8 +401,7 @@ class Layers(nnx.Module):
         """Layer `index` of a cached call with one expert present, as six Pallas kernels: the
         normed q/k/v projection with RoPE, `decode_attention_qkv`'s two (reading q, k and v in
         the projection's rows), the output projection with its gated residual, the normed GeGLU
-        product and the MLP's second product with its residual (`ravel_jax.models.decode_gemms`);
-        with `decode_gemms.CHAIN_OUTPUT_MLP`, those last three as one kernel (`output_mlp`).
+        product and the MLP's second product with its residual (`ravel_jax.models.decode_gemms`).
         Called on the whole stack (not a slice), so that the kernels read the layer's weights in
         place.
 
@@ -443,15 +441,9 @@ class Layers(nnx.Module):
         out_w = attn._out(i).w[...]
         out_w = out_w.reshape(out_w.shape[0], -1, out_w.shape[-1])  # [L, N H, D]
         encoded = encoded.reshape(b * t, -1)
-        if decode_gemms.CHAIN_OUTPUT_MLP:
-            rows, counters = output_mlp(
-                encoded, out_w, rows, attention_rows, mlp.gate_up[...], mlp.linear[...], ffw_rows, index,
-                counters=counters, interpret=attn.interpret,
-            )
-        else:
-            rows, counters = matmul_residual(encoded, out_w, rows, attention_rows, index, **kernel("out"))
-            hidden, counters = norm_matmul(rows, ffw_rows, mlp.gate_up[...], index, geglu=True, **kernel("gate_up"))
-            rows, counters = matmul_residual(hidden, mlp.linear[...], rows, ffw_rows, index, **kernel("down"))
+        rows, counters = matmul_residual(encoded, out_w, rows, attention_rows, index, **kernel("out"))
+        hidden, counters = norm_matmul(rows, ffw_rows, mlp.gate_up[...], index, geglu=True, **kernel("gate_up"))
+        rows, counters = matmul_residual(hidden, mlp.linear[...], rows, ffw_rows, index, **kernel("down"))
         out = list(xs)
         out[i] = rows.reshape(b, t, width)
         return out, KVCache.stack(k, v), counters
