@@ -14,7 +14,7 @@ step").
 `release_dependents` executes it in a program right after that wait, so that the next
 kernel's programs can be launched and reach their own wait while this kernel still runs. It
 cannot change a result: the dependent's wait still holds it until this whole kernel is done.
-Whether it pays is measured in the step (`EARLY_RELEASE`, the benchmarks' --early-release).
+It is behind `EARLY_RELEASE` (the benchmarks' --early-release), off since it did not pay.
 griddepcontrol is PTX for sm_90 (Hopper) and newer: on an older GPU the release does not
 assemble, so leave EARLY_RELEASE off there.
 """
@@ -25,8 +25,9 @@ import jax
 import jax.numpy as jnp
 from jax.experimental.pallas import triton as plgpu
 
-# Read when the kernels are traced (as decode_gemms.LAYER_TILINGS); off until the step is
-# measured faster with it.
+# Read when the kernels are traced (as decode_gemms.LAYER_TILINGS). Off: on an H100 it shortened
+# the step's GPU span by 1.6% and left the step within the noise (benchmarks/RESULTS.md, "parts
+# Q, R and S").
 EARLY_RELEASE = False
 
 
