@@ -145,15 +145,12 @@ class Rope(NamedTuple):
     k_heads: int
 
 
-def _weight_tile(w_ref, layer, inner, columns, transposed: bool) -> Array:
-    """The layer's weight tile at rows `inner` and columns `columns` of w_ref [L, K, N], or of
-    its transpose [L, N, K] (each tile row then a contiguous run of K), as stored."""
-    return w_ref[layer, columns, inner] if transposed else w_ref[layer, inner, columns]
-
-
-def _dot_weight(a: Array, tile: Array, transposed: bool) -> Array:
-    """a [16, block_k] @ a `_weight_tile`, cast to a's dtype on chip."""
-    return plgpu.dot(a, tile.astype(a.dtype), trans_b=transposed)
+def _weight_product(a: Array, w_ref, layer, inner, columns, transposed: bool) -> Array:
+    """a [16, block_k] @ the layer's weight tile at rows `inner` and columns `columns`, of
+    w_ref [L, K, N], or of its transpose [L, N, K] (each tile row then a contiguous run of K)."""
+    if transposed:
+        return plgpu.dot(a, w_ref[layer, columns, inner].astype(a.dtype), trans_b=True)
+    return plgpu.dot(a, w_ref[layer, inner, columns].astype(a.dtype))
 
 
 class _Split(NamedTuple):
@@ -242,6 +239,11 @@ def _norm_matmul_kernel(
     m, width = x_ref.shape
     steps = width // block_k
     first_step, share = _steps(split, steps)
+    # The row's squares from all of x's blocks, loaded together (as stored) before any is
+    # squared: a loop over them waited on each load in turn, four round trips to L2 at pi0.5.
+    blocks = [_tile(x_ref, row0, m, s * block_k, block_k, dtype=None) for s in range(steps)]
+    squares = functools.reduce(jnp.add, (jnp.sum(jnp.square(x.astype(jnp.float32)), axis=1) for x in blocks))
+    inverse_rms = jax.lax.rsqrt(squares / width + RMS_EPS)[:, None]
     if epilogue == "plain":
         starts = (j * block_n,)
     elif epilogue == "geglu":
@@ -250,34 +252,23 @@ def _norm_matmul_kernel(
         half = rope.head_dim // 2
         head, within = j // (half // block_n), (j % (half // block_n)) * block_n
         starts = (head * rope.head_dim + within, head * rope.head_dim + within + half)
-
-    def inputs(s):  # step s's modulation and weight tiles: all but x
-        start = (first_step + s) * block_k
-        scale = _tile(mod_ref, row0, m, start, block_k, layer=layer)
-        shift = _tile(mod_ref, row0, m, width + start, block_k, layer=layer)
-        inner = pl.ds(start, block_k)
-        return scale, shift, *(_weight_tile(w_ref, layer, inner, pl.ds(first, block_n), transposed) for first in starts)
-
-    # Step 0's inputs first, so that the weights' trip to HBM overlaps the norm's loads of x.
-    first_inputs = inputs(0)
-    # The row's squares from all of x's blocks, loaded together (as stored) before any is
-    # squared: a loop over them waited on each load in turn, four round trips to L2 at pi0.5.
-    blocks = [_tile(x_ref, row0, m, s * block_k, block_k, dtype=None) for s in range(steps)]
-    squares = functools.reduce(jnp.add, (jnp.sum(jnp.square(x.astype(jnp.float32)), axis=1) for x in blocks))
-    inverse_rms = jax.lax.rsqrt(squares / width + RMS_EPS)[:, None]
-    if epilogue == "rope":
         valid = row0 + jnp.arange(ROWS) < m
         # Loaded before the products, so that the epilogue does not wait on it.
         positions = plgpu.load(positions_ref[0].at[pl.ds(row0, ROWS)], mask=valid, other=0)
 
-    def step(s, acc, loaded=None):
-        scale, shift, *tiles = inputs(s) if loaded is None else loaded
-        x = _tile(x_ref, row0, m, (first_step + s) * block_k, block_k)
-        y = (x * inverse_rms * (1 + scale) + shift).astype(x_ref.dtype)
-        return tuple(a + _dot_weight(y, tile, transposed) for a, tile in zip(acc, tiles))
+    def step(s, acc):
+        start = (first_step + s) * block_k
+        scale = _tile(mod_ref, row0, m, start, block_k, layer=layer)
+        shift = _tile(mod_ref, row0, m, width + start, block_k, layer=layer)
+        y = (_tile(x_ref, row0, m, start, block_k) * inverse_rms * (1 + scale) + shift).astype(x_ref.dtype)
+        inner = pl.ds(start, block_k)
+        return tuple(
+            a + _weight_product(y, w_ref, layer, inner, pl.ds(first, block_n), transposed)
+            for a, first in zip(acc, starts)
+        )
 
     zeros = tuple(jnp.zeros((ROWS, block_n), jnp.float32) for _ in starts)
-    acc = jax.lax.fori_loop(1, share, step, step(0, zeros, first_inputs))
+    acc = jax.lax.fori_loop(0, share, step, zeros)
 
     def finish(acc):
         if epilogue == "plain":
@@ -323,8 +314,7 @@ def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, bloc
     def step(s, acc):
         start = (first_step + s) * block_k
         h = _tile(h_ref, row0, m, start, block_k).astype(x_ref.dtype)
-        tile = _weight_tile(w_ref, layer, pl.ds(start, block_k), pl.ds(columns, block_n), transposed)
-        return acc + _dot_weight(h, tile, transposed)
+        return acc + _weight_product(h, w_ref, layer, pl.ds(start, block_k), pl.ds(columns, block_n), transposed)
 
     acc = jax.lax.fori_loop(0, share, step, jnp.zeros((ROWS, block_n), jnp.float32))
 
