@@ -22,20 +22,21 @@
 # and a tiling with more splits (about 300 s).
 # Part Q: the Pallas kernels releasing the next kernel as they start, against the default, twice
 # each in turn, then both profiles (about 250 s). Part T: every goal row under pallas_layers, on
-# one machine (about 300 s; parts R and S, since reverted, are in RESULTS.md).
+# one machine (about 300 s; parts R and S, since reverted, are in RESULTS.md). Part U: the host's
+# dispatch of the step against calls with its argument leaves and with as many kernels (about 100 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -305,6 +306,12 @@ case $part in
         step goal 400 bench_rolling.py --layout serving --attention pallas_layers --rows "$rows" \
             --repeats 200 --prefill-repeats 20 --results "$out/goal.md"
         ;;
+    U)  # the step's dispatch (0.11 to 0.46 ms on the H100s so far): its 58 argument leaves, or
+        # the 139 kernels of its CUDA graph?
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step dispatch 150 bench_dispatch.py --attention pallas_layers --chains 1,35,139 --repeats 300 \
+            --results "$out/dispatch.md"
+        ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step runtime 310 bench_runtime.py --ticks 10000 --control-hz 100 --camera-hz 100 \
@@ -315,7 +322,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, E, F, G, H, I, J, K, L, M, N, O, P, Q or T, got $part" >&2
+        echo "part must be A, B, C, E, F, G, H, I, J, K, L, M, N, O, P, Q, T or U, got $part" >&2
         exit 2
         ;;
 esac

@@ -82,7 +82,7 @@ def test_plan_passes_only_flags_its_scripts_take():
     scripts = {script for script, _, _ in steps}
     assert scripts == {
         "bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py",
-        "bench_decode_attention.py", "bench_decode_gemms.py",
+        "bench_decode_attention.py", "bench_decode_gemms.py", "bench_dispatch.py",
     }
     helps = {script: run_script(script, "--help").stdout for script in scripts}
     # rolling_variants hands the flags it does not take to bench_rolling.
@@ -171,6 +171,22 @@ def test_rolling_variants_and_profile_report_their_tables(tmp_path):
     # the jitted step is among the host's events, and no Python frame is
     names = [row["host event (nested events each count in full)"] for row in host]
     assert "PjitFunction(rolling_step)" in names and not any(name.startswith("$") for name in names)
+
+
+def test_bench_dispatch_times_the_step_beside_calls_of_its_leaves_and_of_many_kernels(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    run_script(
+        "bench_dispatch.py", "--small", "--attention", "xla", "--chains", "1,20", "--repeats", "5",
+        "--results", str(results),
+    )
+    (table,) = tables(results.read_text())
+    rows = {row["variant"]: row for row in table}
+    assert list(rows) == ["rolling_step", "step_args_noop", "one_arg_noop", "chain_1", "chain_20"]
+    assert rows["step_args_noop"]["argument leaves"] == rows["rolling_step"]["argument leaves"]
+    assert int(rows["rolling_step"]["argument leaves"]) > 40 and rows["one_arg_noop"]["argument leaves"] == "1"
+    assert rows["step_args_noop"]["kernels"] == rows["one_arg_noop"]["kernels"] == "1"
+    assert int(rows["chain_20"]["kernels"]) >= 20 > int(rows["chain_1"]["kernels"])
+    assert all(0 < float(row["dispatch ms"]) <= float(row["wall ms"]) for row in table)
 
 
 def test_profile_kernel_gaps_charge_each_idle_gap_to_the_kernel_after_it():

@@ -1,0 +1,127 @@
+"""Where a jitted call's host time goes: its argument leaves, or its kernels.
+
+A rolling step's wall time is the host's dispatch (the call's return) followed by the GPU's
+work: on an H100 0.11 to 0.46 ms of dispatch, depending on the machine, before 0.82 ms of
+kernels (benchmarks/RESULTS.md, parts R and M). Whether that dispatch grows with the call's
+argument leaves (the step takes its parameters, state and context as 58 arrays) or with the
+kernels of its CUDA graph (139) decides the lever: fewer leaves, or a step split into
+executables whose dispatches overlap the GPU's work on the one before. Each variant here is
+timed as the step is, each call's outputs freed before the next:
+
+  rolling_step     the step itself (pi0.5 size, bf16, serving layout, --attention)
+  step_args_noop   one kernel over the step's arguments (x + 1 of the state's buffer)
+  one_arg_noop     one kernel over one small array
+  chain_N          N small matrix products in a row over one small array, each its own kernel
+                   (for N in --chains)
+
+  python benchmarks/bench_dispatch.py --attention pallas_layers --results benchmarks/RESULTS.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+from bench_rolling import benchmark_model_config, random_observation, random_params, size_label
+from count_kernels import count_launches, parse_computations
+from flax import nnx
+from report import markdown_table, provenance, publish
+
+from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
+from ravel_jax.rolling import RollingConfig, RollingPolicy, temporal_offset
+
+
+def matmul_chain(n: int):
+    """x [16, 128] through n products with 128 x 128 matrices, each its own kernel (a product
+    does not fuse into the next)."""
+
+    def chain(x, w):
+        for _ in range(n):
+            x = jnp.tanh(x @ w)
+        return x
+
+    return jax.jit(chain)
+
+
+def timed(call, repeats: int) -> tuple[float, float]:
+    """Medians (ms) of the host's dispatch (the call's return) and of the wall time (until its
+    result is ready), over `repeats` calls after 10 of warm-up; each call's outputs are freed
+    before the next."""
+    dispatches, walls = [], []
+    for i in range(repeats + 10):
+        start = time.perf_counter()
+        out = call()
+        dispatched = time.perf_counter()
+        jax.block_until_ready(out)
+        done = time.perf_counter()
+        for leaf in jax.tree.leaves(out):
+            leaf.delete()
+        if i >= 10:
+            dispatches.append((dispatched - start) * 1e3)
+            walls.append((done - start) * 1e3)
+    return statistics.median(dispatches), statistics.median(walls)
+
+
+def kernels_of(jitted, *args) -> int:
+    """Kernel launches per call of `jitted` on `args` (count_kernels' count of its HLO)."""
+    computations, entry = parse_computations(jitted.lower(*args).compile().as_text())
+    return sum(count_launches(computations, entry).values())
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="pallas_layers")
+    parser.add_argument("--chains", default="1,35,139", help="the chain_N variants' N, comma-separated")
+    parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
+    parser.add_argument("--results", help="Markdown file to append the table to")
+    args = parser.parse_args(argv)
+
+    config = benchmark_model_config(horizon=10, text_tokens=200, small=args.small)
+    graphdef, params = random_params(config, seed=0)
+    policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), "serving", args.attention)
+    obs = random_observation(config, 1)
+    context = jax.block_until_ready(policy.encode_context(policy.params, obs))
+    delta = temporal_offset(jnp.array([3]), 10)
+    carry = {"state": policy.init_state(jax.random.key(0), 1)}
+
+    def step():
+        actions, carry["state"] = policy.rolling_step(policy.params, carry["state"], context, delta, obs.state)
+        return actions
+
+    step_args = lambda: (policy.params, carry["state"], context, delta, obs.state)  # noqa: E731
+    noop = jax.jit(lambda params, state, context, delta, robot_state: state.x + 1)
+    one_arg = jax.jit(lambda x: x + 1)
+    x, w = jnp.ones((16, 128), jnp.float32), jnp.eye(128, dtype=jnp.float32)
+    variants = [
+        ("rolling_step", step, len(jax.tree.leaves(step_args())), kernels_of(policy.rolling_step, *step_args())),
+        ("step_args_noop", lambda: noop(*step_args()), len(jax.tree.leaves(step_args())), kernels_of(noop, *step_args())),
+        ("one_arg_noop", lambda: one_arg(x), 1, kernels_of(one_arg, x)),
+    ]
+    for n in map(int, filter(None, args.chains.split(","))):
+        chain = matmul_chain(n)
+        variants.append((f"chain_{n}", lambda chain=chain: chain(x, w), 2, kernels_of(chain, x, w)))
+
+    rows = []
+    for name, call, leaves, kernels in variants:
+        dispatch, wall = timed(call, args.repeats)
+        rows.append([name, leaves, kernels, f"{dispatch:.3f}", f"{wall:.3f}", f"{dispatch / wall:.2f}"])
+        print(f"{name}: dispatch {dispatch:.3f} ms, wall {wall:.3f} ms", flush=True)
+    publish(
+        f"Host dispatch against argument leaves and kernels, {size_label(args.small)} "
+        f"(serving layout, {args.attention} attention)",
+        f"{provenance()}; median of {args.repeats} calls after 10 of warm-up, each call's outputs freed "
+        "before the next; dispatch: the call's return; wall: its result ready. Kernels: launches per "
+        "call in the compiled HLO (count_kernels.py's count).",
+        markdown_table(
+            ["variant", "argument leaves:", "kernels:", "dispatch ms:", "wall ms:", "dispatch / wall:"], rows
+        ),
+        args.results,
+    )
+
+
+if __name__ == "__main__":
+    main()
