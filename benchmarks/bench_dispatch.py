@@ -14,14 +14,21 @@ timed as the step is, each call's outputs freed before the next:
   chain_N          N small matrix products in a row over one small array, each its own kernel
                    (for N in --chains)
 
+A second table gives the step's tails (P50, P95, P99, max of --tail-repeats calls) of dispatch
+and wall time, with Python's garbage collector running and stopped (`gc.disable`), to tell how
+much of a slow call is the host's.
+
   python benchmarks/bench_dispatch.py --attention pallas_layers --results benchmarks/RESULTS.md
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import statistics
 import time
+
+import numpy as np
 
 import jax
 import jax.numpy as jnp
@@ -46,9 +53,9 @@ def matmul_chain(n: int):
     return jax.jit(chain)
 
 
-def timed(call, repeats: int) -> tuple[float, float]:
-    """Medians (ms) of the host's dispatch (the call's return) and of the wall time (until its
-    result is ready), over `repeats` calls after 10 of warm-up; each call's outputs are freed
+def timed(call, repeats: int) -> tuple[list[float], list[float]]:
+    """Milliseconds of the host's dispatch (the call's return) and of the wall time (until its
+    result is ready) of `repeats` calls after 10 of warm-up; each call's outputs are freed
     before the next."""
     dispatches, walls = [], []
     for i in range(repeats + 10):
@@ -62,7 +69,12 @@ def timed(call, repeats: int) -> tuple[float, float]:
         if i >= 10:
             dispatches.append((dispatched - start) * 1e3)
             walls.append((done - start) * 1e3)
-    return statistics.median(dispatches), statistics.median(walls)
+    return dispatches, walls
+
+
+def tails(values: list[float]) -> list[str]:
+    """P50, P95, P99 and max of `values`, formatted."""
+    return [f"{v:.3f}" for v in (*np.percentile(values, [50, 95, 99]), max(values))]
 
 
 def kernels_of(jitted, *args) -> int:
@@ -76,6 +88,7 @@ def main(argv=None) -> None:
     parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="pallas_layers")
     parser.add_argument("--chains", default="1,35,139", help="the chain_N variants' N, comma-separated")
     parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--tail-repeats", type=int, default=2000, help="the step's calls for its tails")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--results", help="Markdown file to append the table to")
     args = parser.parse_args(argv)
@@ -107,18 +120,35 @@ def main(argv=None) -> None:
 
     rows = []
     for name, call, leaves, kernels in variants:
-        dispatch, wall = timed(call, args.repeats)
+        dispatch, wall = (statistics.median(v) for v in timed(call, args.repeats))
         rows.append([name, leaves, kernels, f"{dispatch:.3f}", f"{wall:.3f}", f"{dispatch / wall:.2f}"])
         print(f"{name}: dispatch {dispatch:.3f} ms, wall {wall:.3f} ms", flush=True)
+    tail_rows = []
+    for collector in ("running", "stopped"):
+        if collector == "stopped":
+            gc.collect()
+            gc.disable()
+        try:
+            dispatches, walls = timed(step, args.tail_repeats)
+        finally:
+            gc.enable()
+        tail_rows.append([collector, *tails(dispatches), *tails(walls)])
     publish(
         f"Host dispatch against argument leaves and kernels, {size_label(args.small)} "
         f"(serving layout, {args.attention} attention)",
         f"{provenance()}; median of {args.repeats} calls after 10 of warm-up, each call's outputs freed "
         "before the next; dispatch: the call's return; wall: its result ready. Kernels: launches per "
         "call in the compiled HLO (count_kernels.py's count).",
-        markdown_table(
-            ["variant", "argument leaves:", "kernels:", "dispatch ms:", "wall ms:", "dispatch / wall:"], rows
-        ),
+        [
+            markdown_table(
+                ["variant", "argument leaves:", "kernels:", "dispatch ms:", "wall ms:", "dispatch / wall:"], rows
+            ),
+            f"\nThe step's tails over {args.tail_repeats} calls, ms:\n\n"
+            + markdown_table(
+                ["garbage collector"] + [f"{what} {q}:" for what in ("dispatch", "wall") for q in ("P50", "P95", "P99", "max")],
+                tail_rows,
+            ),
+        ],
         args.results,
     )
 

@@ -23,7 +23,8 @@
 # Part Q: the Pallas kernels releasing the next kernel as they start, against the default, twice
 # each in turn, then both profiles (about 250 s). Part T: every goal row under pallas_layers, on
 # one machine (about 300 s; parts R and S, since reverted, are in RESULTS.md). Part U: the host's
-# dispatch of the step against calls with its argument leaves and with as many kernels (about 100 s).
+# dispatch of the step against calls with its argument leaves and with as many kernels, then the
+# step's tails with Python's garbage collector running and stopped (about 100 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
@@ -307,7 +308,7 @@ case $part in
             --repeats 200 --prefill-repeats 20 --results "$out/goal.md"
         ;;
     U)  # the step's dispatch (0.11 to 0.46 ms on the H100s so far): its 58 argument leaves, or
-        # the 139 kernels of its CUDA graph?
+        # the 139 kernels of its CUDA graph? And how much of its P95 is the host's?
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step dispatch 150 bench_dispatch.py --attention pallas_layers --chains 1,35,139 --repeats 300 \
             --results "$out/dispatch.md"

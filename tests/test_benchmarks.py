@@ -177,9 +177,13 @@ def test_bench_dispatch_times_the_step_beside_calls_of_its_leaves_and_of_many_ke
     results = tmp_path / "RESULTS.md"
     run_script(
         "bench_dispatch.py", "--small", "--attention", "xla", "--chains", "1,20", "--repeats", "5",
-        "--results", str(results),
+        "--tail-repeats", "20", "--results", str(results),
     )
-    (table,) = tables(results.read_text())
+    table, tail = tables(results.read_text())
+    assert [row["garbage collector"] for row in tail] == ["running", "stopped"]
+    for row in tail:
+        assert 0 < float(row["dispatch P50"]) <= float(row["dispatch max"])
+        assert float(row["dispatch P50"]) <= float(row["wall P50"]) <= float(row["wall P95"]) <= float(row["wall max"])
     rows = {row["variant"]: row for row in table}
     assert list(rows) == ["rolling_step", "step_args_noop", "one_arg_noop", "chain_1", "chain_20"]
     assert rows["step_args_noop"]["argument leaves"] == rows["rolling_step"]["argument leaves"]
