@@ -15,8 +15,9 @@ timed as the step is, each call's outputs freed before the next:
                    (for N in --chains)
 
 A second table gives the step's tails (P50, P95, P99, max of --tail-repeats calls) of dispatch
-and wall time, with Python's garbage collector running and stopped (`gc.disable`), to tell how
-much of a slow call is the host's.
+and wall time: as started, with Python's garbage collector stopped (`gc.disable`), and with it
+stopped and the calling thread pinned to one CPU, to tell how much of a slow call is the
+host's and what of the host's.
 
   python benchmarks/bench_dispatch.py --attention pallas_layers --results benchmarks/RESULTS.md
 """
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import os
 import statistics
 import time
 
@@ -124,15 +126,19 @@ def main(argv=None) -> None:
         rows.append([name, leaves, kernels, f"{dispatch:.3f}", f"{wall:.3f}", f"{dispatch / wall:.2f}"])
         print(f"{name}: dispatch {dispatch:.3f} ms, wall {wall:.3f} ms", flush=True)
     tail_rows = []
-    for collector in ("running", "stopped"):
-        if collector == "stopped":
+    cpus = os.sched_getaffinity(0)
+    for host in ("as started", "collector stopped", "collector stopped, pinned to one CPU"):
+        if host != "as started":
             gc.collect()
             gc.disable()
+        if host.endswith("one CPU"):  # this thread only (jax's own threads keep theirs)
+            os.sched_setaffinity(0, {min(cpus)})
         try:
             dispatches, walls = timed(step, args.tail_repeats)
         finally:
             gc.enable()
-        tail_rows.append([collector, *tails(dispatches), *tails(walls)])
+            os.sched_setaffinity(0, cpus)
+        tail_rows.append([host, *tails(dispatches), *tails(walls)])
     publish(
         f"Host dispatch against argument leaves and kernels, {size_label(args.small)} "
         f"(serving layout, {args.attention} attention)",
@@ -145,7 +151,7 @@ def main(argv=None) -> None:
             ),
             f"\nThe step's tails over {args.tail_repeats} calls, ms:\n\n"
             + markdown_table(
-                ["garbage collector"] + [f"{what} {q}:" for what in ("dispatch", "wall") for q in ("P50", "P95", "P99", "max")],
+                ["host"] + [f"{what} {q}:" for what in ("dispatch", "wall") for q in ("P50", "P95", "P99", "max")],
                 tail_rows,
             ),
         ],

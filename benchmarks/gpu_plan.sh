@@ -24,7 +24,7 @@
 # each in turn, then both profiles (about 250 s). Part T: every goal row under pallas_layers, on
 # one machine (about 300 s; parts R and S, since reverted, are in RESULTS.md). Part U: the host's
 # dispatch of the step against calls with its argument leaves and with as many kernels, then the
-# step's tails with Python's garbage collector running and stopped (about 100 s).
+# step's tails as started, with Python's garbage collector stopped, and pinned (about 100 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
