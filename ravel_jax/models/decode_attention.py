@@ -43,7 +43,7 @@ from ravel_jax.models.grid_dependency import release_dependents
 Array = jax.Array
 
 ROWS = 16  # query rows per program; Triton's smallest dot tile
-KEYS = 128  # cached keys per program (the default; a power of two, at least ROWS)
+KEYS = 64  # cached keys per program (the default; a power of two, at least ROWS)
 MASK_VALUE = -2.3819763e38  # openpi's mask value, finite so that a fully masked block stays finite
 JOIN_COLUMNS = 32  # head-dim columns per program of the join (fewer where the head dim is)
 
