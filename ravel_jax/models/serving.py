@@ -115,7 +115,7 @@ def set_attention(model, implementation: str, *, interpret: bool = False) -> Any
     model.PaliGemma.llm.layers.attn.implementation = implementation
     model.PaliGemma.llm.layers.attn.interpret = interpret
     siglip_attention = model.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0
-    siglip_attention.implementation = "cudnn" if implementation == "pallas_layers" else implementation
+    siglip_attention.implementation = implementation
     return model
 
 
