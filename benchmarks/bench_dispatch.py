@@ -28,13 +28,11 @@ import argparse
 import gc
 import os
 import statistics
-import time
-
-import numpy as np
 
 import jax
 import jax.numpy as jnp
-from bench_rolling import benchmark_model_config, random_observation, random_params, size_label
+import numpy as np
+from bench_rolling import benchmark_model_config, dispatch_and_wall, random_observation, random_params, size_label
 from count_kernels import count_launches, parse_computations
 from flax import nnx
 from report import markdown_table, provenance, publish
@@ -56,21 +54,10 @@ def matmul_chain(n: int):
 
 
 def timed(call, repeats: int) -> tuple[list[float], list[float]]:
-    """Milliseconds of the host's dispatch (the call's return) and of the wall time (until its
-    result is ready) of `repeats` calls after 10 of warm-up; each call's outputs are freed
-    before the next."""
-    dispatches, walls = [], []
-    for i in range(repeats + 10):
-        start = time.perf_counter()
-        out = call()
-        dispatched = time.perf_counter()
-        jax.block_until_ready(out)
-        done = time.perf_counter()
-        for leaf in jax.tree.leaves(out):
-            leaf.delete()
-        if i >= 10:
-            dispatches.append((dispatched - start) * 1e3)
-            walls.append((done - start) * 1e3)
+    """Milliseconds of the host's dispatch and of the wall time of `repeats` calls after 10 of
+    warm-up (`dispatch_and_wall`), each call's outputs freed before the next."""
+    dispatch_and_wall(call, 10)
+    dispatches, walls, _ = dispatch_and_wall(call, repeats)
     return dispatches, walls
 
 
@@ -108,12 +95,13 @@ def main(argv=None) -> None:
         return actions
 
     step_args = lambda: (policy.params, carry["state"], context, delta, obs.state)  # noqa: E731
+    step_leaves = len(jax.tree.leaves(step_args()))
     noop = jax.jit(lambda params, state, context, delta, robot_state: state.x + 1)
     one_arg = jax.jit(lambda x: x + 1)
     x, w = jnp.ones((16, 128), jnp.float32), jnp.eye(128, dtype=jnp.float32)
     variants = [
-        ("rolling_step", step, len(jax.tree.leaves(step_args())), kernels_of(policy.rolling_step, *step_args())),
-        ("step_args_noop", lambda: noop(*step_args()), len(jax.tree.leaves(step_args())), kernels_of(noop, *step_args())),
+        ("rolling_step", step, step_leaves, kernels_of(policy.rolling_step, *step_args())),
+        ("step_args_noop", lambda: noop(*step_args()), step_leaves, kernels_of(noop, *step_args())),
         ("one_arg_noop", lambda: one_arg(x), 1, kernels_of(one_arg, x)),
     ]
     for n in map(int, filter(None, args.chains.split(","))):
@@ -127,11 +115,13 @@ def main(argv=None) -> None:
         print(f"{name}: dispatch {dispatch:.3f} ms, wall {wall:.3f} ms", flush=True)
     tail_rows = []
     cpus = os.sched_getaffinity(0)
-    for host in ("as started", "collector stopped", "collector stopped, pinned to one CPU"):
-        if host != "as started":
+    hosts = [("as started", False, False), ("collector stopped", True, False),
+             ("collector stopped, pinned to one CPU", True, True)]
+    for host, stop_collector, pin in hosts:
+        if stop_collector:
             gc.collect()
             gc.disable()
-        if host.endswith("one CPU"):  # this thread only (jax's own threads keep theirs)
+        if pin:  # this thread only (jax's own threads keep theirs)
             os.sched_setaffinity(0, {min(cpus)})
         try:
             dispatches, walls = timed(step, args.tail_repeats)

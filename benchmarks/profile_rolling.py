@@ -20,13 +20,12 @@ import gzip
 import json
 import statistics
 import tempfile
-import time
 
 import jax
 import jax.numpy as jnp
 from bench_rolling import (
-    add_kernel_arguments, apply_kernel_arguments, benchmark_model_config, random_observation, random_params,
-    setup_label, size_label,
+    add_kernel_arguments, apply_kernel_arguments, benchmark_model_config, dispatch_and_wall, random_observation,
+    random_params, setup_label, size_label,
 )
 from flax import nnx
 from report import markdown_table, provenance, publish
@@ -168,16 +167,7 @@ def main(argv=None) -> None:
     def timed_calls() -> tuple[float, float, object]:
         """Medians (ms) of the wall time and the host dispatch of `args.steps` calls, and the
         last call's result."""
-        walls, dispatches = [], []
-        for i in range(args.steps):
-            start = time.perf_counter()
-            out = call()
-            dispatches.append((time.perf_counter() - start) * 1e3)
-            jax.block_until_ready(out)
-            walls.append((time.perf_counter() - start) * 1e3)
-            if args.drop_outputs and i < args.steps - 1:
-                for leaf in jax.tree.leaves(out):
-                    leaf.delete()
+        dispatches, walls, out = dispatch_and_wall(call, args.steps, drop_outputs=args.drop_outputs)
         return statistics.median(walls), statistics.median(dispatches), out
 
     bare_wall, bare_dispatch, _ = timed_calls()
