@@ -104,4 +104,3 @@ def test_reads_each_kernels_grid_dependency_instructions_off_its_ptx():
     assert grid_dependency_instructions(ptx) == {
         "gemm_fusion_dot_7": (1, 1), "norm_geglu": (1, 0), "copy_kernel$1": (0, 0),
     }
-
