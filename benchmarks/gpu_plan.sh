@@ -27,21 +27,19 @@
 # step's tails as started, with Python's garbage collector stopped, and pinned (about 100 s).
 # Part V: the Pallas kernels' spare programs loading the next products' weights into L2
 # (l2_warm), two warmings against none, in turns, then the profiles (about 450 s cold).
-# Part W, after V: the output projection's spare programs warming the GeGLU weights or the
-# down product's, and the GeGLU product's the down product's, by their profiles (about 300 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|W
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|W}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|W}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -335,20 +333,6 @@ case $part in
             --rows rolling_step,rolling_step_table --repeats 300 --label "round 2" --results "$out/steps.md"
         step profile_warm_cheap 45 profile_rolling.py --layout serving --attention pallas_layers \
             --warm "$cheap" --steps 20 --top 14 --drop-outputs --results "$out/profiles.md"
-        ;;
-    W)  # part V: the down product read 1.5 us a layer faster warmed by the output projection's
-        # 64 spare programs, which cost that kernel 0.4; the q/k/v projection's 48, warming the
-        # GeGLU weights (352 KB each), cost it 8.5. So the output projection (64 programs, 6 us)
-        # warms, by many programs with small shares: the GeGLU weights (which gain the most
-        # from L2) or the down product's; and the GeGLU product's 128 programs the down
-        # product's, beside its own (two fit an SM). The span decides
-        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step profile 150 profile_rolling.py --layout serving --attention pallas_layers \
-            --steps 20 --top 8 --drop-outputs --results "$out/profiles.md"
-        for warm in out=gate_up:128 out=gate_up:192 out=down:128 out=gate_up:128,gate_up=down:128; do
-            step "profile_$warm" 60 profile_rolling.py --layout serving --attention pallas_layers --warm "$warm" \
-                --steps 20 --top 8 --drop-outputs --results "$out/profiles.md"
-        done
         ;;
     U)  # the step's dispatch (0.11 to 0.46 ms on the H100s so far): its 58 argument leaves, or
         # the 139 kernels of its CUDA graph? And how much of its P95 is the host's?
