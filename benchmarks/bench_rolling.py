@@ -43,7 +43,7 @@ from flax import nnx
 from report import markdown_table, provenance, publish
 
 from ravel_jax.config import Pi0Config
-from ravel_jax.models import grid_dependency, l2_warm
+from ravel_jax.models import grid_dependency
 from ravel_jax.models.decode_gemms import LAYER_TILINGS, parse_layer_tilings
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.observation import Observation
@@ -92,8 +92,7 @@ def benchmark_model_config(horizon: int, text_tokens: int, small: bool) -> Pi0Co
 
 
 def add_kernel_arguments(parser: argparse.ArgumentParser) -> None:
-    """The Pallas kernels' settings that benchmarks try: --layer-tilings, --early-release and
-    --warm."""
+    """The Pallas kernels' settings that benchmarks try: --layer-tilings and --early-release."""
     parser.add_argument(
         "--layer-tilings", default="",
         help="pallas_layers' product tilings to use instead of decode_gemms.LAYER_TILINGS', e.g. "
@@ -104,11 +103,6 @@ def add_kernel_arguments(parser: argparse.ArgumentParser) -> None:
         help="the Pallas kernels' programs let the next kernel launch as they start "
         "(ravel_jax.models.grid_dependency.EARLY_RELEASE)",
     )
-    parser.add_argument(
-        "--warm", default="",
-        help="pallas_layers' kernels whose extra programs load another product's weights into L2, "
-        "e.g. qkv=gate_up:48,out=down:64 (KERNEL=PRODUCT:PROGRAMS, ravel_jax.models.l2_warm)",
-    )
 
 
 def setup_label(layout: str, attention: str, kernels_label: str) -> str:
@@ -118,16 +112,12 @@ def setup_label(layout: str, attention: str, kernels_label: str) -> str:
 
 def apply_kernel_arguments(args: argparse.Namespace) -> str:
     """Puts `add_kernel_arguments`' settings where the kernels read them when they are traced
-    (decode_gemms.LAYER_TILINGS, grid_dependency.EARLY_RELEASE, l2_warm.LAYER_WARMING); returns
-    a label for the tables, "" where none are given."""
+    (decode_gemms.LAYER_TILINGS, grid_dependency.EARLY_RELEASE); returns a label for the
+    tables, "" where none are given."""
     tilings = parse_layer_tilings(args.layer_tilings)
     LAYER_TILINGS.update(tilings)
     grid_dependency.EARLY_RELEASE = args.early_release
-    l2_warm.LAYER_WARMING.update(l2_warm.parse_layer_warming(args.warm))
-    parts = [
-        f"tilings {args.layer_tilings}" if tilings else "", "early release" if args.early_release else "",
-        f"warming {args.warm}" if args.warm else "",
-    ]
+    parts = [f"tilings {args.layer_tilings}" if tilings else "", "early release" if args.early_release else ""]
     return ", ".join(filter(None, parts))
 
 

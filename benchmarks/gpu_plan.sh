@@ -25,21 +25,19 @@
 # one machine (about 300 s; parts R and S, since reverted, are in RESULTS.md). Part U: the host's
 # dispatch of the step against calls with its argument leaves and with as many kernels, then the
 # step's tails as started, with Python's garbage collector stopped, and pinned (about 100 s).
-# Part V: the Pallas kernels' spare programs loading the next products' weights into L2
-# (l2_warm), two warmings against none, in turns, then the profiles (about 450 s cold).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -308,31 +306,6 @@ case $part in
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step goal 400 bench_rolling.py --layout serving --attention pallas_layers --rows "$rows" \
             --repeats 200 --prefill-repeats 20 --results "$out/goal.md"
-        ;;
-    V)  # the products read 8-31% faster from L2 (the products alone, one layer against 18):
-        # warming "all" has the q/k/v projection's spare programs load the GeGLU weights, the
-        # attention's the output projection's, the output projection's the down product's;
-        # "cheap" only the last two. Each in its own process, in turns; the profiles' per-kernel
-        # times say what each kernel gained and what its warming programs cost it
-        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        all=qkv=gate_up:48,attention=out:45,out=down:64
-        cheap=attention=out:45,out=down:64
-        step default_1 150 bench_rolling.py --layout serving --attention pallas_layers \
-            --rows rolling_step,rolling_step_table --repeats 300 --label "round 1" --results "$out/steps.md"
-        step warm_all_1 70 bench_rolling.py --layout serving --attention pallas_layers --warm "$all" \
-            --rows rolling_step,rolling_step_table --repeats 300 --label "round 1" --results "$out/steps.md"
-        step profile 45 profile_rolling.py --layout serving --attention pallas_layers \
-            --steps 20 --top 14 --drop-outputs --results "$out/profiles.md"
-        step profile_warm_all 45 profile_rolling.py --layout serving --attention pallas_layers --warm "$all" \
-            --steps 20 --top 14 --drop-outputs --results "$out/profiles.md"
-        step warm_cheap_1 70 bench_rolling.py --layout serving --attention pallas_layers --warm "$cheap" \
-            --rows rolling_step,rolling_step_table --repeats 300 --label "round 1" --results "$out/steps.md"
-        step default_2 45 bench_rolling.py --layout serving --attention pallas_layers \
-            --rows rolling_step,rolling_step_table --repeats 300 --label "round 2" --results "$out/steps.md"
-        step warm_all_2 45 bench_rolling.py --layout serving --attention pallas_layers --warm "$all" \
-            --rows rolling_step,rolling_step_table --repeats 300 --label "round 2" --results "$out/steps.md"
-        step profile_warm_cheap 45 profile_rolling.py --layout serving --attention pallas_layers \
-            --warm "$cheap" --steps 20 --top 14 --drop-outputs --results "$out/profiles.md"
         ;;
     U)  # the step's dispatch (0.11 to 0.46 ms on the H100s so far): its 58 argument leaves, or
         # the 139 kernels of its CUDA graph? And how much of its P95 is the host's?

@@ -38,7 +38,6 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from ravel_jax.models import l2_warm
 from ravel_jax.models.grid_dependency import release_dependents
 
 Array = jax.Array
@@ -78,7 +77,7 @@ class QkvRows(NamedTuple):
 
 def _kernel(
     layer_ref, new_ref, kv_ref, bias_ref, acc_ref, max_ref, sum_ref,
-    *, cache_len: int, block: int, new_len: int, qkv_rows: QkvRows | None, interpret: bool, ids,
+    *, cache_len: int, block: int, new_len: int, qkv_rows: QkvRows | None, interpret: bool,
 ):
     """One program: rows [16 r, 16 r + 16) of KV head k of batch b against key block j.
 
@@ -88,8 +87,8 @@ def _kernel(
     may attend, MASK_VALUE elsewhere); acc_ref [B, K, J, R, H], max_ref and sum_ref
     [B, K, J, R], float32.
     """
-    b, k, j = ids[0], ids[1], ids[3]
-    r = release_dependents(ids[2], interpret=interpret)
+    b, k, j = pl.program_id(0), pl.program_id(1), pl.program_id(3)
+    r = release_dependents(pl.program_id(2), interpret=interpret)
     rows = pl.ds(r * ROWS, ROWS)
     head_dim = kv_ref.shape[-1]
     if qkv_rows is None:
@@ -175,9 +174,9 @@ def _check_cache(cache: Array, b: int, t: int, h: int, mask: Array, keys_per_blo
         raise ValueError(f"decode_attention needs a cached prefix of at least {ROWS} keys, found {cache_len}")
 
 
-def _attend(new, cache, layer, mask, heads, out_dtype, keys_per_block, interpret, qkv_rows, warm=None):
+def _attend(new, cache, layer, mask, heads, out_dtype, keys_per_block, interpret, qkv_rows):
     """The two kernels over `new` (packed, or the projection's rows with `qkv_rows`) ->
-    [B, T, N, H] in out_dtype; `warm`'s programs (`l2_warm`) past the attention's key blocks."""
+    [B, T, N, H] in out_dtype."""
     b, t = mask.shape[:2]
     cache_len, kv_heads, h = cache.shape[3:]
     groups = heads // kv_heads
@@ -195,22 +194,21 @@ def _attend(new, cache, layer, mask, heads, out_dtype, keys_per_block, interpret
     blocks_padded = 1 << (key_blocks - 1).bit_length()
     join_columns = math.gcd(JOIN_COLUMNS, h)  # heads of 16 (the fixtures') take 16
     partial = jax.ShapeDtypeStruct((b, kv_heads, blocks_padded, rows_padded), jnp.float32)
-    outputs = [jax.ShapeDtypeStruct((b, kv_heads, blocks_padded, rows_padded, h), jnp.float32), partial, partial]
-    operands = [layer, new, cache, bias]
-    grid, spec, sink = l2_warm.extend(warm, (b, kv_heads, rows_padded // ROWS, key_blocks), 3, len(outputs))
-    if warm is not None:
-        operands, outputs = [*operands, l2_warm.rows_view(warm.stack)], [*outputs, sink]
-    kernel = functools.partial(
-        _kernel, cache_len=cache_len, block=block, new_len=new_padded, qkv_rows=qkv_rows, interpret=interpret
-    )
     partials = pl.pallas_call(
-        l2_warm.warming(kernel, spec, len(grid)),
-        out_shape=tuple(outputs),
-        grid=grid,
+        functools.partial(
+            _kernel, cache_len=cache_len, block=block, new_len=new_padded, qkv_rows=qkv_rows,
+            interpret=interpret,
+        ),
+        out_shape=(
+            jax.ShapeDtypeStruct((b, kv_heads, blocks_padded, rows_padded, h), jnp.float32),
+            partial,
+            partial,
+        ),
+        grid=(b, kv_heads, rows_padded // ROWS, key_blocks),
         compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=1),
         interpret=interpret,
         name="decode_attention",
-    )(*operands)[:3]
+    )(layer, new, cache, bias)
     out = pl.pallas_call(
         functools.partial(_join_kernel, blocks=key_blocks, columns=join_columns, interpret=interpret),
         out_shape=jax.ShapeDtypeStruct((b, kv_heads, rows_padded, h), out_dtype),
@@ -272,14 +270,12 @@ def decode_attention(
 
 def decode_attention_qkv(
     qkv: Array, cache: Array, layer: Array | int, mask: Array, heads: int,
-    *, keys_per_block: int = KEYS, interpret: bool = False, warm: l2_warm.Warm | None = None,
+    *, keys_per_block: int = KEYS, interpret: bool = False,
 ) -> Array:
     """`decode_attention` of q and the new keys and values as one projection's rows, read in
     place: qkv [B, T, (N + 2K) H] (q heads, then k, then v; RoPE applied, q scaled by H^-0.5,
     as `ravel_jax.models.decode_gemms.norm_matmul` with `Rope` makes them), heads = N; the
-    other arguments and the result as `decode_attention`'s, in qkv's dtype. `warm`: a weight
-    stack for extra programs of the attention kernel to load into L2 (`l2_warm.Warm`), of the
-    layer `layer` + warm.offset."""
+    other arguments and the result as `decode_attention`'s, in qkv's dtype."""
     b, t, width = qkv.shape
     kv_heads, h = cache.shape[4:]
     _check_cache(cache, b, t, h, mask, keys_per_block)
@@ -289,4 +285,4 @@ def decode_attention_qkv(
             f"columns for N = {heads} query heads, found {qkv.shape}"
         )
     rows = qkv.reshape(b * t, width).astype(cache.dtype)
-    return _attend(rows, cache, layer, mask, heads, qkv.dtype, keys_per_block, interpret, QkvRows(t, heads), warm)
+    return _attend(rows, cache, layer, mask, heads, qkv.dtype, keys_per_block, interpret, QkvRows(t, heads))

@@ -45,7 +45,6 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from ravel_jax.models import l2_warm
 from ravel_jax.models.grid_dependency import release_dependents
 
 Array = jax.Array
@@ -156,25 +155,22 @@ def _weight_product(a: Array, w_ref, layer, inner, columns, transposed: bool) ->
 
 class _Split(NamedTuple):
     """A program's share of a split-K product (static but for the refs): `splits` programs
-    per output tile, program_id(2) this one's; `column_blocks` the output's (program_id(1)
-    may run past them, in warming programs: `l2_warm`); partial_ref [S, R, C] float32 (R the
-    rows rounded up to 16), counter_ref [T] int32 (one per output tile, 0 between calls)."""
+    per output tile, program_id(2) this one's; partial_ref [S, R, C] float32 (R the rows
+    rounded up to 16), counter_ref [T] int32 (one per output tile, 0 between calls)."""
 
     splits: int
     interpret: bool
-    column_blocks: int = 1
     partial_ref: object = None
     counter_ref: object = None
 
 
-def _steps(split: _Split, steps: int, ids):
-    """(first step, steps) of the share of the inner dimension's `steps` of the program of
-    program ids `ids`."""
+def _steps(split: _Split, steps: int):
+    """(first step, steps) of this program's share of the inner dimension's `steps`."""
     share = steps // split.splits
-    return (ids[2] * share if split.splits > 1 else 0), share
+    return (pl.program_id(2) * share if split.splits > 1 else 0), share
 
 
-def _finish(split: _Split, acc, starts, epilogue, ids) -> None:
+def _finish(split: _Split, acc, starts, epilogue) -> None:
     """Hands the tile's sums to `epilogue` (which stores them): this program's `acc` (one
     [16, block_n] per column start in `starts`) when it made the whole inner dimension; with
     split-K, every program stores its partial sums and takes a ticket from the counter of its
@@ -191,11 +187,11 @@ def _finish(split: _Split, acc, starts, epilogue, ids) -> None:
     if split.splits == 1:
         epilogue(acc)
         return
-    rows = pl.ds(ids[0] * ROWS, ROWS)
-    tile = ids[0] * split.column_blocks + ids[1]
+    rows = pl.ds(pl.program_id(0) * ROWS, ROWS)
+    tile = pl.program_id(0) * pl.num_programs(1) + pl.program_id(1)
     block_n = acc[0].shape[1]
     for a, first in zip(acc, starts):
-        split.partial_ref[ids[2], rows, pl.ds(first, block_n)] = a
+        split.partial_ref[pl.program_id(2), rows, pl.ds(first, block_n)] = a
     if not split.interpret:
         plgpu.debug_barrier()
     arrived = plgpu.atomic_add(split.counter_ref, (tile,), jnp.ones((), jnp.int32))
@@ -223,7 +219,7 @@ def _split_refs(split: _Split, refs) -> tuple[_Split, list]:
 
 
 def _norm_matmul_kernel(
-    layer_ref, x_ref, mod_ref, w_ref, *refs, block_n, block_k, epilogue, rope, transposed, split, ids
+    layer_ref, x_ref, mod_ref, w_ref, *refs, block_n, block_k, epilogue, rope, transposed, split
 ):
     """One program: rows [16 i, 16 i + 16) by output column block j.
 
@@ -238,11 +234,11 @@ def _norm_matmul_kernel(
     """
     split, refs = _split_refs(split, refs)
     *positions_ref, out_ref = refs
-    row0, j = release_dependents(ids[0], interpret=split.interpret) * ROWS, ids[1]
+    row0, j = release_dependents(pl.program_id(0), interpret=split.interpret) * ROWS, pl.program_id(1)
     layer = layer_ref[0]
     m, width = x_ref.shape
     steps = width // block_k
-    first_step, share = _steps(split, steps, ids)
+    first_step, share = _steps(split, steps)
     # The row's squares from all of x's blocks, loaded together (as stored) before any is
     # squared: a loop over them waited on each load in turn, four round trips to L2 at pi0.5.
     blocks = [_tile(x_ref, row0, m, s * block_k, block_k, dtype=None) for s in range(steps)]
@@ -293,12 +289,10 @@ def _norm_matmul_kernel(
             pl.when((head >= rope.q_heads) & (head < rope.q_heads + rope.k_heads))(lambda: store(*rotated))
             pl.when(head >= rope.q_heads + rope.k_heads)(lambda: store(*acc))
 
-    _finish(split, acc, starts, finish, ids)
+    _finish(split, acc, starts, finish)
 
 
-def _matmul_residual_kernel(
-    layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, block_n, block_k, transposed, split, ids
-):
+def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, block_n, block_k, transposed, split):
     """One program: rows [16 i, 16 i + 16) by columns [block_n j, block_n j + block_n).
 
     layer_ref [1] int32; h_ref [M, F]; w_ref [L, F, D] (transposed: [L, D, F]); x_ref [M, D];
@@ -306,11 +300,11 @@ def _matmul_residual_kernel(
     `_Split`'s refs around out_ref.
     """
     split, (out_ref,) = _split_refs(split, refs)
-    row0, j = release_dependents(ids[0], interpret=split.interpret) * ROWS, ids[1]
+    row0, j = release_dependents(pl.program_id(0), interpret=split.interpret) * ROWS, pl.program_id(1)
     layer = layer_ref[0]
     m, inner = h_ref.shape
     width = x_ref.shape[1]
-    first_step, share = _steps(split, inner // block_k, ids)
+    first_step, share = _steps(split, inner // block_k)
 
     columns = j * block_n
     # The epilogue's operands, loaded before the products so that it does not wait on them.
@@ -327,7 +321,7 @@ def _matmul_residual_kernel(
     def finish(acc):
         _store_tile(out_ref, row0, m, columns, residual + gate * acc[0])
 
-    _finish(split, (acc,), (columns,), finish, ids)
+    _finish(split, (acc,), (columns,), finish)
 
 
 def _check(name: str, x: Array, modulation: Array, w: Array, inner: int, width: int, transposed: bool) -> int:
@@ -357,50 +351,38 @@ def split_counters(size: int = COUNTERS) -> Array:
     return jnp.zeros((size,), jnp.int32)
 
 
-def _launch(
-    kernel, operands, out_shape, grid, tiling: Tiling, steps: int, columns: int, counters, interpret, name, warm
-):
-    """Runs `kernel` over grid (row blocks, column blocks) x tiling.splits, with `warm`'s
-    programs past the column blocks (`l2_warm`). Returns the output, or (output, counters)
-    where `counters` is given (a split-K product needs it: `columns` is then the partials'
-    width, the kernel's weight columns)."""
+def _launch(kernel, operands, out_shape, grid, tiling: Tiling, steps: int, columns: int, counters, interpret, name):
+    """Runs `kernel` over grid (row blocks, column blocks) x tiling.splits. Returns the output,
+    or (output, counters) where `counters` is given (a split-K product needs it: `columns` is
+    then the partials' width, the kernel's weight columns)."""
     if tiling.splits < 1:
         raise ValueError(f"{name}: splits must be at least 1, got {tiling.splits}")
     splits = math.gcd(tiling.splits, steps)
-    kernel = functools.partial(kernel, split=_Split(splits, interpret, grid[1]))
-    outputs = [out_shape]
-    if splits > 1:
-        if counters is None:
-            raise ValueError(f"{name}: split-K (splits = {splits}) needs counters (decode_gemms.split_counters())")
-        tiles = grid[0] * grid[1]
-        if counters.ndim != 1 or counters.dtype != jnp.int32 or counters.shape[0] < tiles:
-            raise ValueError(
-                f"{name}: counters must be int32 [T] with T >= {tiles} output tiles, "
-                f"found {counters.dtype} {counters.shape}"
-            )
-        outputs += [
-            jax.ShapeDtypeStruct((splits, grid[0] * ROWS, columns), jnp.float32),
-            jax.ShapeDtypeStruct(counters.shape, counters.dtype),
-        ]
-        operands = [*operands, counters]
-    grid, spec, sink = l2_warm.extend(warm, (*grid, splits), 1, len(outputs))
-    if warm is not None:
-        operands, outputs = [*operands, l2_warm.rows_view(warm.stack)], [*outputs, sink]
-    aliases = {len(operands) - 1 - (warm is not None): 2} if splits > 1 else {}
-    results = pl.pallas_call(
-        l2_warm.warming(kernel, spec, len(grid)), out_shape=tuple(outputs), input_output_aliases=aliases, grid=grid,
-        compiler_params=tiling.compiler_params(), interpret=interpret, name=name,
-    )(*operands)
-    out = results[0]
-    if splits > 1:
-        return out, results[2]
-    return out if counters is None else (out, counters)
+    kernel = functools.partial(kernel, split=_Split(splits, interpret))
+    params = dict(grid=(*grid, splits), compiler_params=tiling.compiler_params(), interpret=interpret, name=name)
+    if splits == 1:
+        out = pl.pallas_call(kernel, out_shape=out_shape, **params)(*operands)
+        return out if counters is None else (out, counters)
+    if counters is None:
+        raise ValueError(f"{name}: split-K (splits = {splits}) needs counters (decode_gemms.split_counters())")
+    tiles = grid[0] * grid[1]
+    if counters.ndim != 1 or counters.dtype != jnp.int32 or counters.shape[0] < tiles:
+        raise ValueError(
+            f"{name}: counters must be int32 [T] with T >= {tiles} output tiles, "
+            f"found {counters.dtype} {counters.shape}"
+        )
+    partials = jax.ShapeDtypeStruct((splits, grid[0] * ROWS, columns), jnp.float32)
+    counter_shape = jax.ShapeDtypeStruct(counters.shape, counters.dtype)
+    out, _, counters = pl.pallas_call(
+        kernel, out_shape=(out_shape, partials, counter_shape), input_output_aliases={len(operands): 2}, **params
+    )(*operands, counters)
+    return out, counters
 
 
 def norm_matmul(
     x: Array, modulation: Array, w: Array, layer: Array | int, *, geglu: bool = False,
     rope: Rope | None = None, transposed: bool = False, tiling: Tiling = Tiling(), counters: Array | None = None,
-    interpret: bool = False, warm: l2_warm.Warm | None = None,
+    interpret: bool = False,
 ) -> Array | tuple[Array, Array]:
     """norm(x) @ w[layer]; or GeGLU, gelu_tanh(norm(x) @ W_gate) * (norm(x) @ W_up); or the
     q/k/v projection with RoPE applied to q and k and q scaled by H^-0.5.
@@ -420,7 +402,6 @@ def norm_matmul(
       counters: `split_counters()` (or what the last product gave back); needed with
         tiling.splits > 1.
       interpret: run in Pallas's interpreter (any backend, slow), for checking on the CPU.
-      warm: another weight stack for extra programs to load into L2 (`l2_warm.Warm`).
 
     Returns:
       [M, N] in x's dtype; with counters, ([M, N], the counters, zeroed again).
@@ -454,22 +435,21 @@ def norm_matmul(
     weight_columns = 2 * columns if geglu else columns
     return _launch(
         kernel, operands, out_shape, (_row_blocks(rows), blocks), tiling, width // block_k, weight_columns,
-        counters, interpret, f"norm_{epilogue}", warm,
+        counters, interpret, f"norm_{epilogue}",
     )
 
 
 def matmul_residual(
     h: Array, w: Array, x: Array, modulation: Array, layer: Array | int, *, transposed: bool = False,
     tiling: Tiling = Tiling(), counters: Array | None = None, interpret: bool = False,
-    warm: l2_warm.Warm | None = None,
 ) -> Array | tuple[Array, Array]:
     """x + gate * (h @ w[layer]), the gate the last third of modulation[layer]'s rows.
 
     Args:
       h: [M, F]; w: [L, F, D] (transposed: [L, D, F]); x: [M, D] (the residual stream);
       modulation [L, M, 3D].
-      layer, transposed, tiling, counters, interpret, warm: as `norm_matmul` (block_k divides
-        F, block_n D).
+      layer, transposed, tiling, counters, interpret: as `norm_matmul` (block_k divides F,
+        block_n D).
 
     Returns:
       [M, D] in x's dtype; with counters, ([M, D], the counters, zeroed again).
@@ -487,5 +467,5 @@ def matmul_residual(
     return _launch(
         kernel, (_layer(layer), h, w, x, modulation), jax.ShapeDtypeStruct((rows, width), x.dtype),
         (_row_blocks(rows), width // block_n), tiling, h.shape[1] // block_k, width, counters, interpret,
-        "matmul_residual", warm,
+        "matmul_residual",
     )

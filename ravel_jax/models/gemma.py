@@ -32,7 +32,6 @@ from ravel_jax.models.decode_attention import MASK_VALUE, decode_attention, deco
 from ravel_jax.models.decode_gemms import (
     LAYER_TILINGS, RMS_EPS, ROPE_MAX_WAVELENGTH, Rope, matmul_residual, norm_matmul, split_counters,
 )
-from ravel_jax.models.l2_warm import LAYER_WARMING, Warm, layer_offset
 from ravel_jax.models.linear import Dense, lecun_normal, zeros
 from ravel_jax.models.scan import scan_layer_range, scan_layers
 
@@ -432,29 +431,19 @@ class Layers(nnx.Module):
         heads = qkv_proj.w.shape[-1] // attn.head_dim - 2 * attn.num_kv_heads
         rope = Rope(positions.reshape(b * t), attn.head_dim, heads, attn.num_kv_heads)
 
+        def kernel(product):  # the product's tiling (decode_gemms.LAYER_TILINGS) and the mode
+            return dict(tiling=LAYER_TILINGS[product], counters=counters, interpret=attn.interpret)
+
+        projected, counters = norm_matmul(rows, attention_rows, qkv_proj.w[...], index, rope=rope, **kernel("qkv"))
+        projected = projected.reshape(b, t, -1)
+        encoded = decode_attention_qkv(projected, cache.stack, cache.layer, mask, heads, interpret=attn.interpret)
+        k, v = jnp.split(projected.reshape(b, t, -1, attn.head_dim)[:, :, heads:], 2, axis=2)
         out_w = attn._out(i).w[...]
         out_w = out_w.reshape(out_w.shape[0], -1, out_w.shape[-1])  # [L, N H, D]
-        weights = {"qkv": qkv_proj.w[...], "out": out_w, "gate_up": mlp.gate_up[...], "down": mlp.linear[...]}
-
-        def warm(kernel):  # the weights the kernel's spare programs load into L2 (l2_warm.LAYER_WARMING)
-            if kernel not in LAYER_WARMING:
-                return None
-            product, programs = LAYER_WARMING[kernel]
-            return Warm(weights[product], layer_offset(kernel, product), programs)
-
-        def kernel(product):  # the product's tiling (decode_gemms.LAYER_TILINGS) and the mode
-            return dict(tiling=LAYER_TILINGS[product], counters=counters, interpret=attn.interpret, warm=warm(product))
-
-        projected, counters = norm_matmul(rows, attention_rows, weights["qkv"], index, rope=rope, **kernel("qkv"))
-        projected = projected.reshape(b, t, -1)
-        encoded = decode_attention_qkv(
-            projected, cache.stack, cache.layer, mask, heads, interpret=attn.interpret, warm=warm("attention")
-        )
-        k, v = jnp.split(projected.reshape(b, t, -1, attn.head_dim)[:, :, heads:], 2, axis=2)
         encoded = encoded.reshape(b * t, -1)
         rows, counters = matmul_residual(encoded, out_w, rows, attention_rows, index, **kernel("out"))
-        hidden, counters = norm_matmul(rows, ffw_rows, weights["gate_up"], index, geglu=True, **kernel("gate_up"))
-        rows, counters = matmul_residual(hidden, weights["down"], rows, ffw_rows, index, **kernel("down"))
+        hidden, counters = norm_matmul(rows, ffw_rows, mlp.gate_up[...], index, geglu=True, **kernel("gate_up"))
+        rows, counters = matmul_residual(hidden, mlp.linear[...], rows, ffw_rows, index, **kernel("down"))
         out = list(xs)
         out[i] = rows.reshape(b, t, width)
         return out, KVCache.stack(k, v), counters
