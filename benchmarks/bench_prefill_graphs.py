@@ -1,0 +1,125 @@
+"""The VLM prefill (`encode_context`) under XLA option variants, with each call's outputs freed
+before the next and held through it.
+
+A caller that keeps a context while the next one is encoded (the runtime's context worker
+does: the action loop reads the old context until the new one is ready) makes every call's
+outputs land where the last call's did not. XLA runs the prefill as CUDA graphs and records a
+graph again whenever a buffer it uses has moved (`command_buffer::update`), so the held case
+pays that on the host every call while the GPU waits. This benchmark times both cases for each
+variant: a variant is `label=OPTION=VALUE[;OPTION=VALUE...]`, XLA options added to the
+policy's own prefill options (`rolling.PREFILL_COMPILER_OPTIONS`), e.g.
+`no_graphs=xla_gpu_enable_command_buffer=` (no CUDA graphs: every kernel launched on its own).
+The first variant is the baseline of the ratio column; the variants run in turns, `--rounds`
+times, in one process, on the same parameters and observation; their outputs must agree.
+
+  python benchmarks/bench_prefill_graphs.py --variant graphs= \
+      --variant no_graphs=xla_gpu_enable_command_buffer= --results benchmarks/RESULTS.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+
+import jax
+import numpy as np
+from bench_rolling import benchmark_model_config, dispatch_and_wall, random_observation, random_params, size_label
+from flax import nnx
+from report import markdown_table, provenance, publish
+
+from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
+from ravel_jax.rolling import PREFILL_COMPILER_OPTIONS, RollingConfig, RollingPolicy
+
+
+def parse_variant(text: str) -> tuple[str, dict[str, str]]:
+    """'no_graphs=xla_gpu_enable_command_buffer=' -> ("no_graphs", {"xla_gpu_enable_command_buffer": ""})."""
+    label, sep, rest = text.partition("=")
+    if not sep or not label:
+        raise SystemExit(f"--variant {text!r}: expected label=[OPTION=VALUE[;OPTION=VALUE...]]")
+    options = {}
+    for item in filter(None, rest.split(";")):
+        option, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--variant {text!r}: {item!r} is not OPTION=VALUE")
+        options[option] = value
+    return label, options
+
+
+def checksum(context) -> float:
+    return sum(float(np.abs(np.asarray(leaf, np.float32)).sum()) for leaf in jax.tree.leaves(context))
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--variant", action="append", required=True, help="label=[OPTION=VALUE[;...]]")
+    parser.add_argument("--calls", type=int, default=30, help="timed calls per variant, case and round")
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--layout", choices=["serving", "stacked"], default="serving")
+    parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="pallas_layers")
+    parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
+    parser.add_argument("--results", help="Markdown file to append the table to")
+    args = parser.parse_args(argv)
+    variants = [parse_variant(v) for v in args.variant]
+
+    config = benchmark_model_config(horizon=10, text_tokens=200, small=args.small)
+    graphdef, params = random_params(config, seed=0)
+    policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), args.layout, args.attention)
+    obs = random_observation(config, 1)
+    base_options = PREFILL_COMPILER_OPTIONS[policy.prefill_gemms] or {}
+
+    def prefill(params, obs):
+        return policy.merge(params).prefill(obs)
+
+    calls, sums = {}, {}
+    for label, options in variants:
+        jitted = jax.jit(prefill, compiler_options={**base_options, **options} or None)
+        calls[label] = lambda jitted=jitted: jitted(policy.params, obs)
+        for _ in range(3):
+            out = jax.block_until_ready(calls[label]())
+        sums[label] = checksum(out)
+        del out
+        print(f"{label}: compiled, output sum {sums[label]:.6e}", flush=True)
+    base_label = variants[0][0]
+    for label, total in sums.items():
+        if total != sums[base_label]:
+            print(f"note: {label}'s outputs sum to {total:.6e} against {sums[base_label]:.6e}", flush=True)
+
+    walls = {(label, held): [] for label, _ in variants for held in (False, True)}
+    dispatches = {key: [] for key in walls}
+    for _ in range(args.rounds):
+        for label, _ in variants:
+            for held in (False, True):
+                dispatch, wall, out = dispatch_and_wall(calls[label], args.calls, drop_outputs=not held)
+                del out
+                dispatches[label, held] += dispatch
+                walls[label, held] += wall
+    rows = []
+    for held in (False, True):
+        base = statistics.median(walls[base_label, held])
+        for label, options in variants:
+            wall, dispatch = walls[label, held], dispatches[label, held]
+            median = statistics.median(wall)
+            rows.append([
+                label, "; ".join(f"{k}={v}" for k, v in options.items()), "held" if held else "freed",
+                f"{median:.3f}", f"{np.percentile(wall, 95):.3f}", f"{statistics.median(dispatch):.3f}",
+                f"{median / base:.3f}", f"{sums[label]:.6e}",
+            ])
+        print(f"{'held' if held else 'freed'}: " + ", ".join(f"{r[0]} {r[3]} ms" for r in rows[-len(variants):]), flush=True)
+    publish(
+        f"encode_context under XLA option variants, outputs freed and held, {size_label(args.small)} "
+        f"({args.layout} layout, {args.attention} attention, {policy.prefill_gemms} prefill GEMMs)",
+        f"{provenance()}; batch 1, 3 cameras, 200 text tokens; {args.rounds} rounds of {args.calls} calls per "
+        "variant and case, the variants in turns in one process. Freed: each call's outputs deleted before the "
+        "next call; held: kept through it (as a caller that keeps the last context). Ratio: median over the "
+        f"first variant's ({base_label}) in the same case.",
+        markdown_table(
+            ["variant", "XLA options added", "outputs", "median ms:", "P95 ms:", "dispatch ms:", f"ratio to {base_label}:",
+             "output sum:"],
+            rows,
+        ),
+        args.results,
+    )
+
+
+if __name__ == "__main__":
+    main()
