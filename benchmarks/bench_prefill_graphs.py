@@ -1,16 +1,19 @@
 """The VLM prefill (`encode_context`) under XLA option variants, with each call's outputs freed
-before the next and held through it.
+before the next, held through it, and held with every call's observation in new buffers.
 
 A caller that keeps a context while the next one is encoded (the runtime's context worker
 does: the action loop reads the old context until the new one is ready) makes every call's
-outputs land where the last call's did not. XLA runs the prefill as CUDA graphs and records a
-graph again whenever a buffer it uses has moved (`command_buffer::update`), so the held case
-pays that on the host every call while the GPU waits. This benchmark times both cases for each
-variant: a variant is `label=OPTION=VALUE[;OPTION=VALUE...]`, XLA options added to the
-policy's own prefill options (`rolling.PREFILL_COMPILER_OPTIONS`), e.g.
-`no_graphs=xla_gpu_enable_command_buffer=` (no CUDA graphs: every kernel launched on its own).
-The first variant is the baseline of the ratio column; the variants run in turns, `--rounds`
-times, in one process, on the same parameters and observation; their outputs must agree.
+outputs land where the last call's did not, and each new camera frame arrives in buffers of
+its own. XLA runs the prefill as CUDA graphs and records a graph again whenever a buffer it
+uses has moved (`command_buffer::update`), so the held cases pay that on the host every call
+while the GPU waits. This benchmark times the three cases for each variant: a variant is
+`label=OPTION=VALUE[;OPTION=VALUE...]`, XLA options added to the policy's own prefill options
+(`rolling.PREFILL_COMPILER_OPTIONS`), e.g. `no_graphs=xla_gpu_enable_command_buffer=` (no
+CUDA graphs: every kernel launched on its own) or
+`skip=xla_gpu_command_buffer_update_mode=SKIP_PROFILED`. The first variant is the baseline of
+the ratio column; the variants run in turns, `--rounds` times, in one process, on the same
+parameters and observation (copied to 4 sets of buffers for the new-observation case, before
+the timing); their outputs must agree.
 
   python benchmarks/bench_prefill_graphs.py --variant graphs= \
       --variant no_graphs=xla_gpu_enable_command_buffer= --results benchmarks/RESULTS.md
@@ -65,17 +68,22 @@ def main(argv=None) -> None:
     graphdef, params = random_params(config, seed=0)
     policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), args.layout, args.attention)
     obs = random_observation(config, 1)
+    # The same observation in 4 sets of buffers of their own, as new camera frames arrive.
+    frames = [jax.tree.map(lambda x: x.copy(), obs) for _ in range(4)]
     base_options = PREFILL_COMPILER_OPTIONS[policy.prefill_gemms] or {}
 
     def prefill(params, obs):
         return policy.merge(params).prefill(obs)
 
+    cases = {"freed": (True, False), "held": (False, False), "held, new observation": (False, True)}
     calls, sums = {}, {}
     for label, options in variants:
         jitted = jax.jit(prefill, compiler_options={**base_options, **options} or None)
-        calls[label] = lambda jitted=jitted: jitted(policy.params, obs)
+        calls[label, False] = lambda jitted=jitted: jitted(policy.params, obs)
+        count = iter(range(1 << 62))
+        calls[label, True] = lambda jitted=jitted, count=count: jitted(policy.params, frames[next(count) % len(frames)])
         for _ in range(3):
-            out = jax.block_until_ready(calls[label]())
+            out = jax.block_until_ready(calls[label, False]())
         sums[label] = checksum(out)
         del out
         print(f"{label}: compiled, output sum {sums[label]:.6e}", flush=True)
@@ -84,33 +92,34 @@ def main(argv=None) -> None:
         if total != sums[base_label]:
             print(f"note: {label}'s outputs sum to {total:.6e} against {sums[base_label]:.6e}", flush=True)
 
-    walls = {(label, held): [] for label, _ in variants for held in (False, True)}
+    walls = {(label, case): [] for label, _ in variants for case in cases}
     dispatches = {key: [] for key in walls}
     for _ in range(args.rounds):
         for label, _ in variants:
-            for held in (False, True):
-                dispatch, wall, out = dispatch_and_wall(calls[label], args.calls, drop_outputs=not held)
+            for case, (drop, new_frames) in cases.items():
+                dispatch, wall, out = dispatch_and_wall(calls[label, new_frames], args.calls, drop_outputs=drop)
                 del out
-                dispatches[label, held] += dispatch
-                walls[label, held] += wall
+                dispatches[label, case] += dispatch
+                walls[label, case] += wall
     rows = []
-    for held in (False, True):
-        base = statistics.median(walls[base_label, held])
+    for case in cases:
+        base = statistics.median(walls[base_label, case])
         for label, options in variants:
-            wall, dispatch = walls[label, held], dispatches[label, held]
+            wall, dispatch = walls[label, case], dispatches[label, case]
             median = statistics.median(wall)
             rows.append([
-                label, "; ".join(f"{k}={v}" for k, v in options.items()), "held" if held else "freed",
+                label, "; ".join(f"{k}={v}" for k, v in options.items()), case,
                 f"{median:.3f}", f"{np.percentile(wall, 95):.3f}", f"{statistics.median(dispatch):.3f}",
                 f"{median / base:.3f}", f"{sums[label]:.6e}",
             ])
-        print(f"{'held' if held else 'freed'}: " + ", ".join(f"{r[0]} {r[3]} ms" for r in rows[-len(variants):]), flush=True)
+        print(f"{case}: " + ", ".join(f"{r[0]} {r[3]} ms" for r in rows[-len(variants):]), flush=True)
     publish(
-        f"encode_context under XLA option variants, outputs freed and held, {size_label(args.small)} "
+        f"encode_context under XLA option variants, outputs freed or held, {size_label(args.small)} "
         f"({args.layout} layout, {args.attention} attention, {policy.prefill_gemms} prefill GEMMs)",
         f"{provenance()}; batch 1, 3 cameras, 200 text tokens; {args.rounds} rounds of {args.calls} calls per "
         "variant and case, the variants in turns in one process. Freed: each call's outputs deleted before the "
-        "next call; held: kept through it (as a caller that keeps the last context). Ratio: median over the "
+        "next call; held: kept through it (as a caller that keeps the last context); new observation: held, "
+        "and each call's observation one of 4 copies in buffers of their own. Ratio: median over the "
         f"first variant's ({base_label}) in the same case.",
         markdown_table(
             ["variant", "XLA options added", "outputs", "median ms:", "P95 ms:", "dispatch ms:", f"ratio to {base_label}:",
