@@ -307,9 +307,11 @@ class JitWithOptions:
     backends, and with them the rounding, may differ. `lower` and `_cache_size` are the
     Python-call executable's."""
 
-    def __init__(self, fn, compiler_options: dict | None):
-        self.traced = jax.jit(fn)
-        self.called = jax.jit(fn, compiler_options=compiler_options) if compiler_options else self.traced
+    def __init__(self, fn, compiler_options: dict | None, **jit_kwargs):
+        self.traced = jax.jit(fn, **jit_kwargs)
+        self.called = (
+            jax.jit(fn, compiler_options=compiler_options, **jit_kwargs) if compiler_options else self.traced
+        )
 
     def __call__(self, *args):
         if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(args)):
@@ -338,6 +340,8 @@ class RollingPolicy:
     Python on every call, which cost about 0.15 ms per call on a 2-core CPU host.
 
       encode_context(params, obs) -> PrefixContext
+      encode_context_into(params, obs, spare) -> PrefixContext in spare's buffers (donated)
+      copy_context(context) -> the same PrefixContext in new buffers
       rolling_step(params, state, context, delta, robot_state, fop_obs=None)
           -> (actions [B, h, A], new_state)
       synchronous_chunk(params, state, obs, delta0=0.0) -> (actions [B, K, h, A], new_state)
@@ -355,8 +359,14 @@ class RollingPolicy:
     None for a model without offset conditioning. The two chunks are plain methods over two
     jitted functions each, so the prefill is compiled once, with its own options.
 
-    On a GPU the step runs as one CUDA graph, which XLA records again whenever a buffer it uses
-    has moved since the last call. Free the last step's actions (copy them to the host, drop
+    On a GPU each function runs as CUDA graphs, which XLA records again whenever a buffer they
+    use has moved since the last call. A caller that keeps each context while the next one is
+    encoded (the runtime's context worker) makes every prefill's outputs land elsewhere: the
+    re-recording cost 2.6-4.7 ms a prefill on H100 hosts (benchmarks/RESULTS.md, "The prefill's
+    CUDA graphs"). `encode_context_into` writes the context into the buffers of a donated
+    spare instead, so that a caller that always passes back the same spare keeps the prefill's
+    buffers where they were, and `copy_context` gives it a context of its own to keep
+    (`ravel_jax.runtime.encoder.ContextEncoder` does both). Free the last step's actions (copy them to the host, drop
     the array) before the next step, as `ravel_jax.runtime.action_loop` does: a held array
     makes the next call's actions land elsewhere, and the re-recording cost 0.12 ms a step on
     an H100 (benchmarks/RESULTS.md, part O).
@@ -415,6 +425,13 @@ class RollingPolicy:
         def encode_context(params, obs) -> PrefixContext:
             return merge(params).prefill(obs)
 
+        def encode_context_into(params, obs, spare) -> PrefixContext:
+            del spare  # donated: the context is written into its buffers
+            return merge(params).prefill(obs)
+
+        def copy_context(context: PrefixContext) -> PrefixContext:
+            return jax.tree.map(jnp.copy, context)
+
         def rolling_step(params, state, context, delta, robot_state, fop_obs=None):
             return rolling_update(merge(params), config, state, context, robot_state, delta, fop_obs)
 
@@ -468,6 +485,11 @@ class RollingPolicy:
 
         self.prefill_gemms = prefill_gemms
         self.encode_context = JitWithOptions(encode_context, PREFILL_COMPILER_OPTIONS[prefill_gemms])
+        # keep_unused: the spare is never read, and jit would otherwise drop it, and the aliasing.
+        self.encode_context_into = JitWithOptions(
+            encode_context_into, PREFILL_COMPILER_OPTIONS[prefill_gemms], donate_argnums=2, keep_unused=True
+        )
+        self.copy_context = jax.jit(copy_context)
         self.rolling_step = jax.jit(rolling_step, donate_argnums=1)
         self.modulation_table = jax.jit(modulation_table, static_argnums=2)
         self.rolling_step_table = jax.jit(rolling_step_table, donate_argnums=2)

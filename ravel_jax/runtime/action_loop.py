@@ -51,6 +51,7 @@ from ravel_jax.runtime.context_worker import (
     PublishedContext,
     StampedObservation,
 )
+from ravel_jax.runtime.encoder import ContextEncoder
 from ravel_jax.runtime.kernels import RuntimeKernels
 from ravel_jax.runtime.timing import TickRecord, TimingLog
 
@@ -110,7 +111,8 @@ class ActionLoop:
     encoded synchronously), then `tick` at the control rate; `close` stops the worker thread.
 
     encode: the threads design's encoder, Observation -> PrefixContext; by default the kernels'
-      jitted prefill. Tests pass a slow or failing one.
+      jitted prefill through a `ContextEncoder` (in pieces, with `pieces` > 1). Tests pass a
+      slow or failing one.
     """
 
     def __init__(
@@ -151,7 +153,8 @@ class ActionLoop:
     def _default_encoder(self) -> Callable[[Observation], Any]:
         kernels = self.kernels
         if len(kernels.pieces) == 1:
-            return lambda obs: kernels.encode(kernels.params, obs)
+            # The published context is kept while the next one is encoded: encoded in place.
+            return ContextEncoder(kernels.policy, kernels.params)
 
         def encode_in_pieces(obs):
             carry = None
