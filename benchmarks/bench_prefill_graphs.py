@@ -10,8 +10,10 @@ while the GPU waits. This benchmark times the three cases for each variant: a va
 `label=OPTION=VALUE[;OPTION=VALUE...]`, XLA options added to the policy's own prefill options
 (`rolling.PREFILL_COMPILER_OPTIONS`), e.g. `no_graphs=xla_gpu_enable_command_buffer=` (no
 CUDA graphs: every kernel launched on its own) or
-`skip=xla_gpu_command_buffer_update_mode=SKIP_PROFILED`. The first variant is the baseline of
-the ratio column; the variants run in turns, `--rounds` times, in one process, on the same
+`skip=xla_gpu_command_buffer_update_mode=SKIP_PROFILED`. With --encoder, one more row per case:
+`ravel_jax.runtime.ContextEncoder` over the policy's own prefill, which encodes into buffers of
+its own and hands out a copy (its working buffers must stay put through every call after the
+first; the benchmark checks). The first variant is the baseline of the ratio column; the variants run in turns, `--rounds` times, in one process, on the same
 parameters and observation (copied to 4 sets of buffers for the new-observation case, before
 the timing); their outputs must agree.
 
@@ -32,6 +34,7 @@ from report import markdown_table, provenance, publish
 
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.rolling import PREFILL_COMPILER_OPTIONS, RollingConfig, RollingPolicy
+from ravel_jax.runtime import ContextEncoder
 
 
 def parse_variant(text: str) -> tuple[str, dict[str, str]]:
@@ -55,6 +58,9 @@ def checksum(context) -> float:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variant", action="append", required=True, help="label=[OPTION=VALUE[;...]]")
+    parser.add_argument(
+        "--encoder", action="store_true", help="also time ravel_jax.runtime.ContextEncoder (the runtime's encoder)"
+    )
     parser.add_argument("--calls", type=int, default=30, help="timed calls per variant, case and round")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--layout", choices=["serving", "stacked"], default="serving")
@@ -87,6 +93,17 @@ def main(argv=None) -> None:
         sums[label] = checksum(out)
         del out
         print(f"{label}: compiled, output sum {sums[label]:.6e}", flush=True)
+    if args.encoder:
+        encoder = ContextEncoder(policy, policy.params)
+        calls["encoder", False] = lambda: encoder(obs)
+        count = iter(range(1 << 62))
+        calls["encoder", True] = lambda: encoder(frames[next(count) % len(frames)])
+        for _ in range(3):
+            out = jax.block_until_ready(calls["encoder", False]())
+        sums["encoder"] = checksum(out)
+        del out
+        variants.append(("encoder", {}))
+        working = encoder.working_buffers()
     base_label = variants[0][0]
     for label, total in sums.items():
         if total != sums[base_label]:
@@ -101,6 +118,8 @@ def main(argv=None) -> None:
                 del out
                 dispatches[label, case] += dispatch
                 walls[label, case] += wall
+    if args.encoder and encoder.working_buffers() != working:
+        raise SystemExit("encoder: its working buffers moved between calls")
     rows = []
     for case in cases:
         base = statistics.median(walls[base_label, case])
@@ -108,7 +127,8 @@ def main(argv=None) -> None:
             wall, dispatch = walls[label, case], dispatches[label, case]
             median = statistics.median(wall)
             rows.append([
-                label, "; ".join(f"{k}={v}" for k, v in options.items()), case,
+                label, "ContextEncoder" if label == "encoder" else "; ".join(f"{k}={v}" for k, v in options.items()),
+                case,
                 f"{median:.3f}", f"{np.percentile(wall, 95):.3f}", f"{statistics.median(dispatch):.3f}",
                 f"{median / base:.3f}", f"{sums[label]:.6e}",
             ])
@@ -122,7 +142,7 @@ def main(argv=None) -> None:
         "and each call's observation one of 4 copies in buffers of their own. Ratio: median over the "
         f"first variant's ({base_label}) in the same case.",
         markdown_table(
-            ["variant", "XLA options added", "outputs", "median ms:", "P95 ms:", "dispatch ms:", f"ratio to {base_label}:",
+            ["variant", "XLA options added (or path)", "outputs", "median ms:", "P95 ms:", "dispatch ms:", f"ratio to {base_label}:",
              "output sum:"],
             rows,
         ),
