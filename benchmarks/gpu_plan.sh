@@ -25,19 +25,22 @@
 # one machine (about 300 s; parts R and S, since reverted, are in RESULTS.md). Part U: the host's
 # dispatch of the step against calls with its argument leaves and with as many kernels, then the
 # step's tails as started, with Python's garbage collector stopped, and pinned (about 100 s).
+# Part X: the prefill with its outputs freed, kept, and kept with new observations, plain,
+# without CUDA graphs and through ContextEncoder, then the runtime's threads design against the
+# interleaved one (about 270 s; part B is the full runtime table).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -306,6 +309,14 @@ case $part in
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step goal 400 bench_rolling.py --layout serving --attention pallas_layers --rows "$rows" \
             --repeats 200 --prefill-repeats 20 --results "$out/goal.md"
+        ;;
+    X)  # a kept context made XLA re-record the prefill's CUDA graphs every call (3925737's
+        # profile); ContextEncoder encodes into buffers of its own and hands out a copy
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step prefill_graphs 200 bench_prefill_graphs.py --calls 40 --rounds 2 --variant graphs= \
+            --variant no_graphs=xla_gpu_enable_command_buffer= --encoder --results "$out/prefill_graphs.md"
+        step runtime 170 bench_runtime.py --ticks 2000 --warmup 200 --pieces 2 --threads-pieces 1 \
+            --results "$out/runtime.md"
         ;;
     U)  # the step's dispatch (0.11 to 0.46 ms on the H100s so far): its 58 argument leaves, or
         # the 139 kernels of its CUDA graph? And how much of its P95 is the host's?

@@ -12,11 +12,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 BENCHMARKS = REPO / "benchmarks"
 sys.path.insert(0, str(BENCHMARKS))
+from bench_prefill_graphs import parse_variant as parse_option_variant  # noqa: E402
 from rolling_variants import parse_variant  # noqa: E402
 
 
@@ -82,7 +84,7 @@ def test_plan_passes_only_flags_its_scripts_take():
     scripts = {script for script, _, _ in steps}
     assert scripts == {
         "bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py",
-        "bench_decode_attention.py", "bench_decode_gemms.py", "bench_dispatch.py",
+        "bench_decode_attention.py", "bench_decode_gemms.py", "bench_dispatch.py", "bench_prefill_graphs.py",
     }
     helps = {script: run_script(script, "--help").stdout for script in scripts}
     # rolling_variants hands the flags it does not take to bench_rolling.
@@ -98,10 +100,17 @@ def test_plan_passes_only_flags_its_scripts_take():
 
 def test_plan_variants_parse_and_their_xla_flags_exist():
     steps = plan_steps()
-    variants = [args[i + 1] for _, args, _ in steps for i, a in enumerate(args) if a == "--variant"]
+    variants = {
+        script: [args[i + 1] for s, args, _ in steps if s == script for i, a in enumerate(args) if a == "--variant"]
+        for script in ("rolling_variants.py", "bench_prefill_graphs.py")
+    }
     plan = (BENCHMARKS / "gpu_plan.sh").read_text()
-    assert len(variants) == plan.count("--variant ") > 0
-    flag_sets = {parse_variant(text)[3]: text for text in variants}  # each distinct set checked once
+    assert sum(map(len, variants.values())) == plan.count("--variant ") > 0
+    # bench_prefill_graphs' variants are compile options, which the CPU client checks by name and value.
+    for text in variants["bench_prefill_graphs.py"]:
+        _, options = parse_option_variant(text)
+        jax.jit(lambda x: x + 1, compiler_options=options or None)(jax.numpy.zeros(1)).block_until_ready()
+    flag_sets = {parse_variant(text)[3]: text for text in variants["rolling_variants.py"]}  # each set once
     for _, _, env in steps:  # a step's own XLA_FLAGS=... prefix
         if "XLA_FLAGS" in env:
             flag_sets.setdefault(env["XLA_FLAGS"], f"XLA_FLAGS={env['XLA_FLAGS']}")
@@ -136,6 +145,23 @@ def test_bench_rolling_measures_every_row_the_plan_asks_for(tmp_path):
     assert by_name["first_action_full"]["median ms"] == by_name["sync_full_10"]["median ms"]
     assert all(by_name[name]["median ms"] == median for name, median in progress)
     assert all(float(row["median ms"]) > 0 for row in table)
+
+
+def test_bench_prefill_graphs_times_each_variant_and_the_encoder_in_three_cases(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    run_script(
+        "bench_prefill_graphs.py", "--small", "--layout", "stacked", "--attention", "xla", "--calls", "2",
+        "--rounds", "1", "--variant", "graphs=", "--variant", "no_graphs=xla_gpu_enable_command_buffer=",
+        "--encoder", "--results", str(results),
+    )
+    (table,) = tables(results.read_text())
+    assert [(row["variant"], row["outputs"]) for row in table] == [
+        (variant, case) for case in ("freed", "held", "held, new observation")
+        for variant in ("graphs", "no_graphs", "encoder")
+    ]
+    assert {row["output sum"] for row in table} == {table[0]["output sum"]}  # the same contexts
+    assert all(row["ratio to graphs"] == "1.000" for row in table if row["variant"] == "graphs")
+    assert {row["XLA options added (or path)"] for row in table if row["variant"] == "encoder"} == {"ContextEncoder"}
 
 
 def test_bench_runtime_runs_both_designs(tmp_path):
