@@ -351,44 +351,6 @@ def test_interleaved_tick_releases_the_step_before_its_piece(kernels, monkeypatc
     assert events == ["step", "piece 0", "last piece + step"] * 2
 
 
-def test_interleaved_contexts_land_in_one_spare_and_published_ones_stay_valid(kernels, monkeypatch):
-    """Every finishing tick writes its context into the same buffers (so XLA need not record
-    its CUDA graph again), and the loop publishes copies: each context published along the way
-    is still whole, and still its observation's, after the later finishing ticks."""
-    config = kernels.model_config
-    finishing, landed = kernels.finishing_tick, []
-
-    def recording_finishing(*args):
-        out = finishing(*args)
-        landed.append([leaf.unsafe_buffer_pointer() for leaf in jax.tree.leaves(out[2])])
-        return out
-
-    monkeypatch.setattr(kernels, "finishing_tick", recording_finishing)
-    loop = ActionLoop(
-        kernels, RuntimeConfig(control_hz=HZ, max_offset=50, design="interleaved"), clock=ManualClock()
-    )
-    frames = [observation(config, seed) for seed in range(20, 27)]
-    loop.observe(frames[0])
-    loop.start()
-    kept = {}
-
-    def observe_and_keep(k, slot):
-        published = loop.contexts.latest()
-        kept[published.obs_seq] = published.context
-        loop.observe(frames[k + 1])
-
-    run_fixed_rate(loop, 6, observe_and_keep)
-    loop.close()
-    kept[loop.contexts.latest().obs_seq] = loop.contexts.latest().context
-    assert len(landed) == 3 and landed[0] == landed[1] == landed[2]
-    assert sorted(kept) == [0, 1, 3, 5]
-    for seq, context in kept.items():
-        assert not any(leaf.is_deleted() for leaf in jax.tree.leaves(context))
-        assert set(leaf.unsafe_buffer_pointer() for leaf in jax.tree.leaves(context)).isdisjoint(landed[0])
-        reference = kernels.encode(kernels.params, frames[seq])
-        np.testing.assert_allclose(context.kv_cache.k, reference.kv_cache.k, atol=1e-5, rtol=0)
-
-
 def copied(tree):
     """A fresh copy of every array (the kernels donate the rolling state)."""
     return jax.tree.map(lambda x: jnp.array(x, copy=True), tree)
@@ -401,11 +363,7 @@ def test_finishing_tick_steps_against_the_context_it_finishes(kernels):
     delta = jnp.full((1,), 0.1, jnp.float32)
     state = kernels.init_state(jax.random.key(3), 1, obs.state)
     carry = kernels.piece_only(0)(params, None, obs)
-    spare = kernels.encode(params, other)
-    where = [leaf.unsafe_buffer_pointer() for leaf in jax.tree.leaves(spare)]
-    actions, _, context = kernels.finishing_tick(params, carry, obs, copied(state), delta, obs.state, spare)
-    # The context is written into the spare's buffers.
-    assert [leaf.unsafe_buffer_pointer() for leaf in jax.tree.leaves(context)] == where
+    actions, _, context = kernels.finishing_tick(params, carry, obs, copied(state), delta, obs.state)
     reference = kernels.encode(params, obs)
     expected, _ = kernels.step(params, copied(state), reference, delta, obs.state)
     stale, _ = kernels.step(params, copied(state), kernels.encode(params, other), delta, obs.state)

@@ -143,8 +143,6 @@ class ActionLoop:
             else None
         )
         self._state = None
-        # The interleaved design's finishing ticks write their contexts here (kernels.py).
-        self._spare_context = None
         self._job: _Job | None = None
         self._last_job_seq = -1
         self._last: Dispatch | None = None
@@ -184,8 +182,6 @@ class ActionLoop:
         context = jax.block_until_ready(self._encode(source.obs))
         published = PublishedContext(context, source.timestamp, source.seq, self.clock.now())
         self.contexts.publish(published)
-        if self._worker is None:
-            self._spare_context = self.kernels.copy_context(context)
         self._last_job_seq = source.seq
         self._rng, rng = jax.random.split(self._rng)
         # A copy: the state is donated every tick, and the observation's state buffer is also
@@ -232,14 +228,11 @@ class ActionLoop:
         offset = self.kernels.offset(p, newest.obs.batch_size, self.config.delta0)
         step_params = self._step_params
         if finishing:
-            spare, self._spare_context = self._spare_context, None
             actions, self._state, context = self.kernels.finishing_tick(
                 *step_params, job.carry, job.source.obs, self._state, offset, newest.obs.state,
-                spare, newest.fop_obs,
+                newest.fop_obs,
             )
-            # Dispatched after the tick: the action does not wait for the copy.
-            self._spare_context = context
-            self._finish_piece(job, self.kernels.copy_context(context))
+            self._finish_piece(job, context)
         else:
             actions, self._state = self.kernels.step(
                 *step_params, self._state, published.context, offset, newest.obs.state,

@@ -9,14 +9,11 @@
                                                                   interleaved design runs it
                                                                   after the tick's step, and
                                                                   while the loop holds)
-    finishing_tick(*step_params, carry, obs, state, offset, robot_state, spare, fop_obs)
+    finishing_tick(*step_params, carry, obs, state, offset, robot_state, fop_obs)
         -> (actions [B, h, A], state, PrefixContext)            the last piece, then the rolling
                                                                   update against the context it
                                                                   just finished (offset: that
-                                                                  context's), written into the
-                                                                  buffers of `spare`, a context
-                                                                  it donates
-    copy_context(context) -> PrefixContext                      the context in new buffers
+                                                                  context's)
 
 `step_params(delta0, max_offset)` gives the leading arguments of `step` and `finishing_tick` for
 one loop, and `offset(p, batch, delta0)` the offset argument for a context p control steps old:
@@ -26,11 +23,8 @@ and p itself [B] int32, and the step reads the adaRMS modulations from the table
 their weights (`ravel_jax.rolling.ModulationTable`).
 
 Piece 0 starts a fresh carry (its `carry` argument is ignored: pass None). The rolling state and
-the carry (except into the last piece) are donated; a published context is never donated, so it
-stays valid while the next is built. The finishing tick writes its context into a spare that the
-loop passes back every time and publishes a copy: XLA records a CUDA graph again whenever a
-buffer it uses has moved, and a context that the loop keeps would make every finishing tick's
-land elsewhere (`ravel_jax.runtime.encoder`). Shapes are fixed, so each function traces once per
+the carry (except into the last piece) are donated; a context is never donated, so a published
+one stays valid while the next is built. Shapes are fixed, so each function traces once per
 piece.
 
 The finishing tick hands its context to its own rolling update instead of publishing it for the
@@ -95,7 +89,6 @@ class RuntimeKernels:
         )
         self.pieces = plan_pieces(model.config, pieces, self.unit_costs)
         self.encode = self.policy.encode_context
-        self.copy_context = self.policy.copy_context
         tabled = modulation == "table"
         self.step = self.policy.rolling_step_table if tabled else self.policy.rolling_step
         merge = self.policy.merge
@@ -105,8 +98,7 @@ class RuntimeKernels:
             carry = run_piece(model, self.pieces[i], start_carry(model, obs) if i == 0 else carry, obs)
             return finish(carry) if i == last else carry
 
-        def finishing_tick(params, table, carry, obs, state, offset, robot_state, spare, fop_obs=None):
-            del spare  # donated: the context is written into its buffers
+        def finishing_tick(params, table, carry, obs, state, offset, robot_state, fop_obs=None):
             model = merge(params)
             context = advance(model, last, carry, obs)
             actions, state = rolling_update(
@@ -121,9 +113,8 @@ class RuntimeKernels:
             return jax.jit(only, donate_argnums=1 if i < last else ())
 
         # The last carry becomes the context; its token stream has no output to reuse, so the
-        # carry into the last piece is not donated. keep_unused: jit drops an unused argument,
-        # and its aliasing with it.
-        tick = jax.jit(finishing_tick, donate_argnums=(4, 7), keep_unused=True)
+        # carry into the last piece is not donated.
+        tick = jax.jit(finishing_tick, donate_argnums=4)
         self.finishing_tick = tick if tabled else lambda params, *rest: tick(params, None, *rest)
         self._only = [make_only(i) for i in range(len(self.pieces))]
 
