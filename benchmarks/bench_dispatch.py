@@ -32,13 +32,12 @@ import statistics
 import jax
 import jax.numpy as jnp
 import numpy as np
-from bench_rolling import benchmark_model_config, dispatch_and_wall, random_observation, random_params, size_label
+from bench_rolling import benchmark_policy, dispatch_and_wall, size_label
 from count_kernels import count_launches, parse_computations
-from flax import nnx
 from report import markdown_table, provenance, publish
 
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
-from ravel_jax.rolling import RollingConfig, RollingPolicy, temporal_offset
+from ravel_jax.rolling import temporal_offset
 
 
 def matmul_chain(n: int):
@@ -82,10 +81,7 @@ def main(argv=None) -> None:
     parser.add_argument("--results", help="Markdown file to append the table to")
     args = parser.parse_args(argv)
 
-    config = benchmark_model_config(horizon=10, text_tokens=200, small=args.small)
-    graphdef, params = random_params(config, seed=0)
-    policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), "serving", args.attention)
-    obs = random_observation(config, 1)
+    policy, obs = benchmark_policy("serving", args.attention, args.small)
     context = jax.block_until_ready(policy.encode_context(policy.params, obs))
     delta = temporal_offset(jnp.array([3]), 10)
     carry = {"state": policy.init_state(jax.random.key(0), 1)}

@@ -28,12 +28,11 @@ import statistics
 
 import jax
 import numpy as np
-from bench_rolling import benchmark_model_config, dispatch_and_wall, random_observation, random_params, size_label
-from flax import nnx
+from bench_rolling import benchmark_policy, dispatch_and_wall, size_label
 from report import markdown_table, provenance, publish
 
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
-from ravel_jax.rolling import PREFILL_COMPILER_OPTIONS, RollingConfig, RollingPolicy
+from ravel_jax.rolling import PREFILL_COMPILER_OPTIONS
 from ravel_jax.runtime import ContextEncoder
 
 
@@ -70,10 +69,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     variants = [parse_variant(v) for v in args.variant]
 
-    config = benchmark_model_config(horizon=10, text_tokens=200, small=args.small)
-    graphdef, params = random_params(config, seed=0)
-    policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), args.layout, args.attention)
-    obs = random_observation(config, 1)
+    policy, obs = benchmark_policy(args.layout, args.attention, args.small)
     # The same observation in 4 sets of buffers of their own, as new camera frames arrive.
     frames = [jax.tree.map(lambda x: x.copy(), obs) for _ in range(4)]
     base_options = PREFILL_COMPILER_OPTIONS[policy.prefill_gemms] or {}

@@ -141,6 +141,16 @@ def random_observation(config: Pi0Config, seed: int) -> Observation:
     )
 
 
+def benchmark_policy(layout: str, attention: str, small: bool) -> tuple[RollingPolicy, Observation]:
+    """The profiling scripts' RollingPolicy of K = 10 slots of h = 1 over `random_params` of
+    `benchmark_model_config` (200 text tokens), in `layout` with `attention`, and a random
+    observation of batch 1."""
+    config = benchmark_model_config(horizon=10, text_tokens=200, small=small)
+    graphdef, params = random_params(config, seed=0)
+    policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), layout, attention)
+    return policy, random_observation(config, 1)
+
+
 def timed(fn, repeats: int, warmup: int = 5) -> list[float]:
     """Milliseconds of `fn()` (which must block) over `repeats` calls after `warmup`."""
     for _ in range(warmup):

@@ -24,14 +24,12 @@ import tempfile
 import jax
 import jax.numpy as jnp
 from bench_rolling import (
-    add_kernel_arguments, apply_kernel_arguments, benchmark_model_config, dispatch_and_wall, random_observation,
-    random_params, setup_label, size_label,
+    add_kernel_arguments, apply_kernel_arguments, benchmark_policy, dispatch_and_wall, setup_label, size_label,
 )
-from flax import nnx
 from report import markdown_table, provenance, publish
 
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
-from ravel_jax.rolling import RollingConfig, RollingPolicy, temporal_offset
+from ravel_jax.rolling import temporal_offset
 
 
 def trace_events(trace_dir: str) -> list[dict]:
@@ -137,10 +135,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     kernels_label = apply_kernel_arguments(args)
 
-    config = benchmark_model_config(horizon=10, text_tokens=200, small=args.small)
-    graphdef, params = random_params(config, seed=0)
-    policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), args.layout, args.attention)
-    obs = random_observation(config, 1)
+    policy, obs = benchmark_policy(args.layout, args.attention, args.small)
     context = jax.block_until_ready(policy.encode_context(policy.params, obs))
     delta = temporal_offset(jnp.array([3]), 10)
     state = policy.init_state(jax.random.key(0), 1)
