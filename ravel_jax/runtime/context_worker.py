@@ -8,9 +8,10 @@ newest item (older ones are dropped, never queued):
     observation it was encoded from.
 
 Double buffering: a published context is an immutable set of device arrays. The worker encodes
-the next one into fresh buffers while the action loop reads the published one, and publishing
-swaps one reference under a lock; no function ever donates a published context, so the loop can
-never see one half-written or freed.
+the next one while the action loop reads the published one (the action loop's default encoder,
+`ravel_jax.runtime.encoder.ContextEncoder`, encodes into buffers of its own and publishes a copy
+in fresh ones), and publishing swaps one reference under a lock; no function ever donates a
+published context, so the loop can never see one half-written or freed.
 
 `ContextWorker` (the threads design of DESIGN.md section 4) encodes the newest observation
 whenever one newer than the last it encoded is there. A failed encode is logged and counted,
