@@ -366,10 +366,10 @@ class RollingPolicy:
     CUDA graphs"). `encode_context_into` writes the context into the buffers of a donated
     spare instead, so that a caller that always passes back the same spare keeps the prefill's
     buffers where they were, and `copy_context` gives it a context of its own to keep
-    (`ravel_jax.runtime.encoder.ContextEncoder` does both). Free the last step's actions (copy them to the host, drop
-    the array) before the next step, as `ravel_jax.runtime.action_loop` does: a held array
-    makes the next call's actions land elsewhere, and the re-recording cost 0.12 ms a step on
-    an H100 (benchmarks/RESULTS.md, part O).
+    (`ravel_jax.runtime.encoder.ContextEncoder` does both). Free the last step's actions (copy
+    them to the host, drop the array) before the next step, as `ravel_jax.runtime.action_loop`
+    does: a held array makes the next call's actions land elsewhere, and the re-recording cost
+    0.12 ms a step on an H100 (benchmarks/RESULTS.md, part O).
     """
 
     def __init__(

@@ -52,6 +52,7 @@ def test_encoder_contexts_are_the_prefills_and_stay_valid_while_it_encodes_on(po
         kept.append(encoder(obs))
         where.append(encoder.working_buffers())
     assert where[0] == where[1] == where[2]
+    assert policy.encode_context_into._cache_size() == 1  # one executable for every later call
     for context, obs in zip(kept, frames):
         assert_same(context, policy.encode_context(policy.params, obs))
         assert set(pointers(context)).isdisjoint(where[0])

@@ -110,9 +110,9 @@ class ActionLoop:
     Call `observe` with every new observation, `start` once (cold start: the first context is
     encoded synchronously), then `tick` at the control rate; `close` stops the worker thread.
 
-    encode: the threads design's encoder, Observation -> PrefixContext; by default the kernels'
-      jitted prefill through a `ContextEncoder` (in pieces, with `pieces` > 1). Tests pass a
-      slow or failing one.
+    encode: the threads design's encoder, Observation -> PrefixContext; by default a
+      `ContextEncoder` over the kernels' jitted prefill, or, where the kernels cut the prefill
+      into pieces, the pieces one after another. Tests pass a slow or failing one.
     """
 
     def __init__(

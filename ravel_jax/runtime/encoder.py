@@ -7,10 +7,12 @@ published context until the next is ready), makes every prefill's outputs land i
 buffers: on H100 hosts that re-recording cost 2.6-4.7 ms a prefill of about 10.5
 (benchmarks/RESULTS.md, "The prefill's CUDA graphs").
 
-`ContextEncoder` keeps one working context of its own. Each call encodes into its buffers
-(`RollingPolicy.encode_context_into`, which donates them), so the prefill's graphs find every
-buffer where it was, then returns a copy in new buffers (`RollingPolicy.copy_context`, a graph
-of a few copies) for the caller to keep for as long as it likes. The copy of a pi0.5 context
+`ContextEncoder` keeps one working context of its own: the first call's `encode_context`, whose
+outputs carry the shardings that every later call's spare must have for one executable to serve
+them all. Each later call encodes into its buffers (`RollingPolicy.encode_context_into`, which
+donates them), so the prefill's graphs find every buffer where it was. Every call returns a copy
+in new buffers (`RollingPolicy.copy_context`, a graph of a few copies) for the caller to keep
+for as long as it likes. The copy of a pi0.5 context
 (18 MB) is what the caller pays instead of the re-recording.
 """
 
