@@ -7,7 +7,7 @@ import pytest
 
 from ravel_jax.policy import load_policy
 from ravel_jax.rolling import RollingConfig, RollingPolicy
-from ravel_jax.runtime import ContextEncoder
+from ravel_jax.runtime import ActionLoop, ContextEncoder, ManualClock, RuntimeConfig, RuntimeKernels
 from test_runtime import observation
 
 
@@ -74,3 +74,20 @@ def test_a_failed_encode_leaves_no_working_context(policy, monkeypatch):
     monkeypatch.undo()
     assert_same(encoder(second), policy.encode_context(policy.params, second))
     assert encoder.working_buffers() is not None
+
+
+def test_the_threads_loop_compiles_the_encoders_in_place_prefill_at_start(monkeypatch):
+    """start() encodes the cold-start observation twice through the default encoder, so that
+    its in-place prefill is compiled before the worker's first encode needs it."""
+    model = load_policy(dtype="float32").model
+    kernels = RuntimeKernels(model, RollingConfig(model.config.action_horizon, 1))
+    into = kernels.policy.encode_context_into
+    calls = []
+    monkeypatch.setattr(kernels.policy, "encode_context_into", lambda *args: calls.append(1) or into(*args))
+    loop = ActionLoop(kernels, RuntimeConfig(control_hz=10.0, design="threads"), clock=ManualClock())
+    obs = observation(model.config, 8)
+    loop.observe(obs)
+    published = loop.start()
+    loop.close()
+    assert calls == [1]
+    assert_same(published.context, kernels.encode(kernels.params, obs))
