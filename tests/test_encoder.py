@@ -77,8 +77,8 @@ def test_a_failed_encode_leaves_no_working_context(policy, monkeypatch):
 
 
 def test_the_threads_loop_compiles_the_encoders_in_place_prefill_at_start(monkeypatch):
-    """start() encodes the cold-start observation twice through the default encoder, so that
-    its in-place prefill is compiled before the worker's first encode needs it."""
+    """start() encodes the cold-start observation through the default encoder, whose first call
+    runs its in-place prefill too, so that it is compiled before the worker's first encode."""
     model = load_policy(dtype="float32").model
     kernels = RuntimeKernels(model, RollingConfig(model.config.action_horizon, 1))
     into = kernels.policy.encode_context_into

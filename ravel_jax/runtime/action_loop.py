@@ -173,19 +173,13 @@ class ActionLoop:
         return self.observations.put(obs, self.clock.now() if timestamp is None else timestamp, fop_obs)
 
     def start(self) -> PublishedContext:
-        """Cold start: encodes the newest observation now, publishes it, starts the worker.
-        Through the default `ContextEncoder` it encodes twice, so that both of its executables
-        are compiled before the worker runs."""
+        """Cold start: encodes the newest observation now, publishes it, starts the worker."""
         if self._state is not None:
             raise RuntimeError("the action loop has already started")
         source = self.observations.latest()
         if source is None:
             raise RuntimeError("observe() an observation before start()")
         context = jax.block_until_ready(self._encode(source.obs))
-        if isinstance(self._encode, ContextEncoder):
-            # Once more: the worker's encodes run the encoder's in-place prefill, compiled now
-            # rather than on the worker's first encode while the loop steps on this context.
-            context = jax.block_until_ready(self._encode(source.obs))
         published = PublishedContext(context, source.timestamp, source.seq, self.clock.now())
         self.contexts.publish(published)
         self._last_job_seq = source.seq

@@ -7,13 +7,14 @@ published context until the next is ready), makes every prefill's outputs land i
 buffers: on H100 hosts that re-recording cost 2.6-4.7 ms a prefill of about 10.5
 (benchmarks/RESULTS.md, "The prefill's CUDA graphs").
 
-`ContextEncoder` keeps one working context of its own: the first call's `encode_context`, whose
-outputs carry the shardings that every later call's spare must have for one executable to serve
-them all. Each later call encodes into its buffers (`RollingPolicy.encode_context_into`, which
-donates them), so the prefill's graphs find every buffer where it was. Every call returns a copy
-in new buffers (`RollingPolicy.copy_context`, a graph of a few copies) for the caller to keep
-for as long as it likes. The copy of a pi0.5 context
-(18 MB) is what the caller pays instead of the re-recording.
+`ContextEncoder` keeps one working context of its own. Every call encodes into its buffers
+(`RollingPolicy.encode_context_into`, which donates them), so the prefill's graphs find every
+buffer where it was, and returns a copy in new buffers (`RollingPolicy.copy_context`, a graph of
+a few copies) for the caller to keep for as long as it likes. The copy of a pi0.5 context
+(18 MB) is what the caller pays instead of the re-recording. The first call makes the working
+context with a plain `encode_context` (whose outputs carry the shardings that the spare must
+have for one executable to serve every call) and then encodes into it, so that both executables
+are compiled by the first call, not by a later one that a control loop is waiting on.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ class ContextEncoder:
     """observation -> PrefixContext in buffers of its own, for `policy` over `params`.
 
     Not thread-safe: one encoder per thread that encodes (the context worker). A call that
-    raises leaves no working context behind; the next starts from a plain `encode_context`.
+    raises leaves no working context behind; the next starts again as the first did.
     """
 
     def __init__(self, policy: RollingPolicy, params: dict):
@@ -41,8 +42,7 @@ class ContextEncoder:
         work, self._work = self._work, None
         if work is None:
             work = self.policy.encode_context(self.params, obs)
-        else:
-            work = self.policy.encode_context_into(self.params, obs, work)
+        work = self.policy.encode_context_into(self.params, obs, work)
         self._work = work
         return self.policy.copy_context(work)
 
