@@ -43,7 +43,7 @@ from flax import nnx
 from report import markdown_table, provenance, publish
 
 from ravel_jax.config import Pi0Config
-from ravel_jax.models import grid_dependency
+from ravel_jax.models import grid_dependency, spare_products
 from ravel_jax.models.decode_gemms import LAYER_TILINGS, parse_layer_tilings
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.observation import Observation
@@ -92,7 +92,8 @@ def benchmark_model_config(horizon: int, text_tokens: int, small: bool) -> Pi0Co
 
 
 def add_kernel_arguments(parser: argparse.ArgumentParser) -> None:
-    """The Pallas kernels' settings that benchmarks try: --layer-tilings and --early-release."""
+    """The Pallas kernels' settings that benchmarks try: --layer-tilings, --early-release and
+    --spare-tiles."""
     parser.add_argument(
         "--layer-tilings", default="",
         help="pallas_layers' product tilings to use instead of decode_gemms.LAYER_TILINGS', e.g. "
@@ -103,6 +104,11 @@ def add_kernel_arguments(parser: argparse.ArgumentParser) -> None:
         help="the Pallas kernels' programs let the next kernel launch as they start "
         "(ravel_jax.models.grid_dependency.EARLY_RELEASE)",
     )
+    parser.add_argument(
+        "--spare-tiles", default="",
+        help="the spare programs' tiles of the adaRMS modulations, NxK: N output columns by K inner "
+        "elements a step (ravel_jax.models.spare_products.BLOCK_N, BLOCK_K), e.g. 32x256",
+    )
 
 
 def setup_label(layout: str, attention: str, kernels_label: str) -> str:
@@ -112,12 +118,17 @@ def setup_label(layout: str, attention: str, kernels_label: str) -> str:
 
 def apply_kernel_arguments(args: argparse.Namespace) -> str:
     """Puts `add_kernel_arguments`' settings where the kernels read them when they are traced
-    (decode_gemms.LAYER_TILINGS, grid_dependency.EARLY_RELEASE); returns a label for the
-    tables, "" where none are given."""
+    (decode_gemms.LAYER_TILINGS, grid_dependency.EARLY_RELEASE, spare_products' tiles); returns
+    a label for the tables, "" where none are given."""
     tilings = parse_layer_tilings(args.layer_tilings)
     LAYER_TILINGS.update(tilings)
     grid_dependency.EARLY_RELEASE = args.early_release
-    parts = [f"tilings {args.layer_tilings}" if tilings else "", "early release" if args.early_release else ""]
+    if args.spare_tiles:
+        spare_products.BLOCK_N, spare_products.BLOCK_K = spare_products.parse_tiles(args.spare_tiles)
+    parts = [
+        f"tilings {args.layer_tilings}" if tilings else "", "early release" if args.early_release else "",
+        f"spare tiles {args.spare_tiles}" if args.spare_tiles else "",
+    ]
     return ", ".join(filter(None, parts))
 
 

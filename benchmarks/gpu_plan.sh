@@ -27,20 +27,22 @@
 # step's tails as started, with Python's garbage collector stopped, and pinned (about 100 s).
 # Part X: the prefill with its outputs freed, kept, and kept with new observations, plain,
 # without CUDA graphs and through ContextEncoder, then the runtime's threads design against the
-# interleaved one (about 270 s; part B is the full runtime table).
+# interleaved one (about 270 s; part B is the full runtime table). Part Y: the adaRMS modulations
+# made on the layer kernels' spare programs against a baseline tree, spare tile variants, both
+# profiles, and XLA's own overlap of independent products (bench_streams; about 200 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X|Y
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X|Y}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X|Y}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -318,6 +320,31 @@ case $part in
         step runtime 170 bench_runtime.py --ticks 2000 --warmup 200 --pieces 2 --threads-pieces 1 \
             --results "$out/runtime.md"
         ;;
+    Y)  # the adaRMS modulations made by the layer kernels' spare programs (spare_products),
+        # against the baseline tree .bench_src/base (its commit in RAVEL_BASE_COMMIT) in two
+        # rounds of turns; three other spare tiles; both profiles with outputs freed; and whether
+        # XLA would overlap the modulation products with the layers itself, on streams or in a
+        # CONCURRENT command buffer (bench_streams; about 200 s)
+        : "${RAVEL_BASE_COMMIT:?set it to the commit of the baseline tree}"
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        base=$(realpath ../.bench_src/base)
+        for round in 1 2; do
+            PYTHONPATH=$base:$PWD RAVEL_COMMIT=$RAVEL_BASE_COMMIT step base 120 bench_rolling.py \
+                --layout serving --attention pallas_layers --rows rolling_step,rolling_step_table \
+                --repeats 300 --label "baseline tree, round $round" --results "$out/steps.md"
+            step spare 80 bench_rolling.py --layout serving --attention pallas_layers \
+                --rows rolling_step,rolling_step_table --repeats 300 --label "round $round" --results "$out/steps.md"
+        done
+        for tiles in 32x256 128x256 64x512; do
+            step spare_tiles 80 bench_rolling.py --layout serving --attention pallas_layers --rows rolling_step \
+                --repeats 300 --spare-tiles $tiles --results "$out/tiles.md"
+        done
+        PYTHONPATH=$base:$PWD RAVEL_COMMIT=$RAVEL_BASE_COMMIT step profile_base 60 profile_rolling.py \
+            --layout serving --attention pallas_layers --steps 50 --top 14 --drop-outputs --results "$out/profiles.md"
+        step profile 60 profile_rolling.py --layout serving --attention pallas_layers --steps 50 --top 14 \
+            --drop-outputs --results "$out/profiles.md"
+        step streams 100 bench_streams.py --results "$out/streams.md"
+        ;;
     U)  # the step's dispatch (0.11 to 0.46 ms on the H100s so far): its 58 argument leaves, or
         # the 139 kernels of its CUDA graph? And how much of its P95 is the host's?
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
@@ -334,7 +361,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, E, F, G, H, I, J, K, L, M, N, O, P, Q, T or U, got $part" >&2
+        echo "part must be A, B, C, E, F, G, H, I, J, K, L, M, N, O, P, Q, T, U, X or Y, got $part" >&2
         exit 2
         ;;
 esac

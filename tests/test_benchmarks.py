@@ -85,6 +85,7 @@ def test_plan_passes_only_flags_its_scripts_take():
     assert scripts == {
         "bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py",
         "bench_decode_attention.py", "bench_decode_gemms.py", "bench_dispatch.py", "bench_prefill_graphs.py",
+        "bench_streams.py",
     }
     helps = {script: run_script(script, "--help").stdout for script in scripts}
     # rolling_variants hands the flags it does not take to bench_rolling.
@@ -269,3 +270,18 @@ def test_bench_decode_gemms_checks_each_kernel_then_reports_ratios(tmp_path):
         assert row["GPU us per layer"] == ""
         xla = next(r for r in table if r["product"] == row["product"] and r["variant"] == "xla")
         assert float(row["ratio to xla"]) == pytest.approx(float(row["median us"]) / float(xla["median us"]), abs=2e-3)
+
+
+def test_bench_streams_times_every_variant_and_the_chained_ones_agree(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    run_script(
+        "bench_streams.py", "--chain", "4", "--layers", "2", "--width", "64", "--repeats", "2",
+        "--results", str(results),
+    )
+    (table,) = tables(results.read_text())
+    rows = {row["variant"]: row for row in table}
+    assert len(rows) == 9 and "chain with a GEMM per layer on stream 1, CONCURRENT" in rows
+    chained = {row["output sum"] for label, row in rows.items() if label.startswith("chain with") or "after" in label}
+    alone = {row["output sum"] for label, row in rows.items() if label.startswith("chain alone")}
+    assert len(chained) == 1 and len(alone) == 1 and chained != alone
+    assert all(0 < float(row["median ms"]) <= float(row["P95 ms"]) for row in table)

@@ -215,19 +215,29 @@ def cached_outputs(model, time_per_token: bool, robot_state=None):
 def test_pallas_layers_compute_the_cached_call_of_the_einsum_path(models, monkeypatch, time_per_token):
     """Per-token times (a rolling step's, modulation rows [B, T]) and one time per sample (an
     Euler step's, rows broadcast over the tokens): the velocity agrees with the XLA layers to
-    float32 summation order, and the layers ran through the kernels."""
+    float32 summation order, and the layers ran through the kernels, the q/k/v projection's
+    and output projection's spare programs making the adaRMS modulations."""
     calls = []
-    kernel = gemma.norm_matmul
 
-    def counted(*args, **kwargs):
-        calls.append(kwargs.get("geglu", False))
-        return kernel(*args, **kwargs)
+    def counted(name):
+        kernel = getattr(gemma, name)
 
-    monkeypatch.setattr(gemma, "norm_matmul", counted)
+        def call(*args, **kwargs):
+            calls.append((name, kwargs.get("geglu", False), kwargs.get("spare") is not None))
+            return kernel(*args, **kwargs)
+
+        monkeypatch.setattr(gemma, name, call)
+
+    counted("norm_matmul")
+    counted("matmul_residual")
     model, fused = models
     expected = cached_outputs(model, time_per_token)
     got = cached_outputs(fused, time_per_token)
-    assert calls == [False, True]  # the layer body, traced once (XLA unrolls it)
+    # the layer body, traced once (XLA unrolls it)
+    assert calls == [
+        ("norm_matmul", False, True), ("matmul_residual", False, True), ("norm_matmul", True, False),
+        ("matmul_residual", False, False),
+    ]
     # velocity values up to ~30 at this weight scale
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
 

@@ -21,7 +21,9 @@ fixed order (`_finish`). At M = 10 the kernels are bound by latency and by the S
 occupy, not by bandwidth, so split-K pays where a product has few column blocks (the 1,024
 columns of the output and down products). The norm is recomputed by every program from x (M
 rows, read from L2), its blocks loaded together. Rows past M are masked, never read or written.
-Each program may let the next kernel launch as it starts (`grid_dependency`).
+Each program may let the next kernel launch as it starts (`grid_dependency`). Either kernel may
+also make a small product of its own on programs past its grid (`spare_products`): the adaRMS
+modulations that the layer's later norms and the next layer's first norm need.
 
 Weights may be stored in another dtype than the activations: each tile is cast to x's dtype on
 chip, as the einsum path casts its slice. Modulations are one stack per norm [L, M, 3D]
@@ -45,6 +47,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
+from ravel_jax.models import spare_products
 from ravel_jax.models.grid_dependency import release_dependents
 
 Array = jax.Array
@@ -155,22 +158,25 @@ def _weight_product(a: Array, w_ref, layer, inner, columns, transposed: bool) ->
 
 class _Split(NamedTuple):
     """A program's share of a split-K product (static but for the refs): `splits` programs
-    per output tile, program_id(2) this one's; partial_ref [S, R, C] float32 (R the rows
+    per output tile, program id 2 this one's; `column_blocks` the output's (program id 1 runs
+    past them in spare programs, `spare_products`); partial_ref [S, R, C] float32 (R the rows
     rounded up to 16), counter_ref [T] int32 (one per output tile, 0 between calls)."""
 
     splits: int
     interpret: bool
+    column_blocks: int = 1
     partial_ref: object = None
     counter_ref: object = None
 
 
-def _steps(split: _Split, steps: int):
-    """(first step, steps) of this program's share of the inner dimension's `steps`."""
+def _steps(split: _Split, steps: int, ids):
+    """(first step, steps) of the share of the inner dimension's `steps` of the program of
+    program ids `ids`."""
     share = steps // split.splits
-    return (pl.program_id(2) * share if split.splits > 1 else 0), share
+    return (ids[2] * share if split.splits > 1 else 0), share
 
 
-def _finish(split: _Split, acc, starts, epilogue) -> None:
+def _finish(split: _Split, acc, starts, epilogue, ids) -> None:
     """Hands the tile's sums to `epilogue` (which stores them): this program's `acc` (one
     [16, block_n] per column start in `starts`) when it made the whole inner dimension; with
     split-K, every program stores its partial sums and takes a ticket from the counter of its
@@ -187,11 +193,11 @@ def _finish(split: _Split, acc, starts, epilogue) -> None:
     if split.splits == 1:
         epilogue(acc)
         return
-    rows = pl.ds(pl.program_id(0) * ROWS, ROWS)
-    tile = pl.program_id(0) * pl.num_programs(1) + pl.program_id(1)
+    rows = pl.ds(ids[0] * ROWS, ROWS)
+    tile = ids[0] * split.column_blocks + ids[1]
     block_n = acc[0].shape[1]
     for a, first in zip(acc, starts):
-        split.partial_ref[pl.program_id(2), rows, pl.ds(first, block_n)] = a
+        split.partial_ref[ids[2], rows, pl.ds(first, block_n)] = a
     if not split.interpret:
         plgpu.debug_barrier()
     arrived = plgpu.atomic_add(split.counter_ref, (tile,), jnp.ones((), jnp.int32))
@@ -218,12 +224,17 @@ def _split_refs(split: _Split, refs) -> tuple[_Split, list]:
     return split._replace(partial_ref=partial_ref, counter_ref=counter_ref), [*rest, out_ref]
 
 
+def _mod_layer(mod_ref, layer):
+    """The layer to read mod_ref at: `layer` for a stack [L, M, 3D], None for one layer's rows."""
+    return layer if mod_ref.ndim == 3 else None
+
+
 def _norm_matmul_kernel(
-    layer_ref, x_ref, mod_ref, w_ref, *refs, block_n, block_k, epilogue, rope, transposed, split
+    layer_ref, x_ref, mod_ref, w_ref, *refs, block_n, block_k, epilogue, rope, transposed, split, ids
 ):
     """One program: rows [16 i, 16 i + 16) by output column block j.
 
-    layer_ref [1] int32; x_ref [M, D]; mod_ref [L, M, 3D]; w_ref [L, D, C] (transposed:
+    layer_ref [1] int32; x_ref [M, D]; mod_ref [L, M, 3D] (or [M, 3D], the layer's); w_ref [L, D, C] (transposed:
     [L, C, D]); with RoPE a positions_ref [M] int32; out_ref [M, N]; with split-K, `_Split`'s
     refs around out_ref.
     Columns made per program, by `epilogue`:
@@ -234,11 +245,12 @@ def _norm_matmul_kernel(
     """
     split, refs = _split_refs(split, refs)
     *positions_ref, out_ref = refs
-    row0, j = release_dependents(pl.program_id(0), interpret=split.interpret) * ROWS, pl.program_id(1)
+    row0, j = release_dependents(ids[0], interpret=split.interpret) * ROWS, ids[1]
     layer = layer_ref[0]
+    mod_layer = _mod_layer(mod_ref, layer)
     m, width = x_ref.shape
     steps = width // block_k
-    first_step, share = _steps(split, steps)
+    first_step, share = _steps(split, steps, ids)
     # The row's squares from all of x's blocks, loaded together (as stored) before any is
     # squared: a loop over them waited on each load in turn, four round trips to L2 at pi0.5.
     blocks = [_tile(x_ref, row0, m, s * block_k, block_k, dtype=None) for s in range(steps)]
@@ -258,8 +270,8 @@ def _norm_matmul_kernel(
 
     def step(s, acc):
         start = (first_step + s) * block_k
-        scale = _tile(mod_ref, row0, m, start, block_k, layer=layer)
-        shift = _tile(mod_ref, row0, m, width + start, block_k, layer=layer)
+        scale = _tile(mod_ref, row0, m, start, block_k, layer=mod_layer)
+        shift = _tile(mod_ref, row0, m, width + start, block_k, layer=mod_layer)
         y = (_tile(x_ref, row0, m, start, block_k) * inverse_rms * (1 + scale) + shift).astype(x_ref.dtype)
         inner = pl.ds(start, block_k)
         return tuple(
@@ -289,26 +301,28 @@ def _norm_matmul_kernel(
             pl.when((head >= rope.q_heads) & (head < rope.q_heads + rope.k_heads))(lambda: store(*rotated))
             pl.when(head >= rope.q_heads + rope.k_heads)(lambda: store(*acc))
 
-    _finish(split, acc, starts, finish)
+    _finish(split, acc, starts, finish, ids)
 
 
-def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, block_n, block_k, transposed, split):
+def _matmul_residual_kernel(
+    layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, block_n, block_k, transposed, split, ids
+):
     """One program: rows [16 i, 16 i + 16) by columns [block_n j, block_n j + block_n).
 
     layer_ref [1] int32; h_ref [M, F]; w_ref [L, F, D] (transposed: [L, D, F]); x_ref [M, D];
-    mod_ref [L, M, 3D] (the gate is its last D columns); out_ref [M, D]; with split-K,
-    `_Split`'s refs around out_ref.
+    mod_ref [L, M, 3D] or [M, 3D] (the gate is its last D columns); out_ref [M, D]; with
+    split-K, `_Split`'s refs around out_ref.
     """
     split, (out_ref,) = _split_refs(split, refs)
-    row0, j = release_dependents(pl.program_id(0), interpret=split.interpret) * ROWS, pl.program_id(1)
+    row0, j = release_dependents(ids[0], interpret=split.interpret) * ROWS, ids[1]
     layer = layer_ref[0]
     m, inner = h_ref.shape
     width = x_ref.shape[1]
-    first_step, share = _steps(split, inner // block_k)
+    first_step, share = _steps(split, inner // block_k, ids)
 
     columns = j * block_n
     # The epilogue's operands, loaded before the products so that it does not wait on them.
-    gate = _tile(mod_ref, row0, m, 2 * width + columns, block_n, layer=layer)
+    gate = _tile(mod_ref, row0, m, 2 * width + columns, block_n, layer=_mod_layer(mod_ref, layer))
     residual = _tile(x_ref, row0, m, columns, block_n)
 
     def step(s, acc):
@@ -321,7 +335,7 @@ def _matmul_residual_kernel(layer_ref, h_ref, w_ref, x_ref, mod_ref, *refs, bloc
     def finish(acc):
         _store_tile(out_ref, row0, m, columns, residual + gate * acc[0])
 
-    _finish(split, (acc,), (columns,), finish)
+    _finish(split, (acc,), (columns,), finish, ids)
 
 
 def _check(name: str, x: Array, modulation: Array, w: Array, inner: int, width: int, transposed: bool) -> int:
@@ -332,8 +346,10 @@ def _check(name: str, x: Array, modulation: Array, w: Array, inner: int, width: 
         form = f"[L, N, {inner}] (transposed)" if transposed else f"[L, {inner}, N]"
         raise ValueError(f"{name}: weights must be {form}, found {w.shape}")
     expected = (w.shape[0], x.shape[0], 3 * width)
-    if modulation.shape != expected:
-        raise ValueError(f"{name}: modulation must be [L, M, 3D] = {expected}, found {modulation.shape}")
+    if modulation.shape not in (expected, expected[1:]):
+        raise ValueError(
+            f"{name}: modulation must be [L, M, 3D] = {expected} or one layer's [M, 3D], found {modulation.shape}"
+        )
     return w.shape[1 if transposed else 2]
 
 
@@ -351,46 +367,62 @@ def split_counters(size: int = COUNTERS) -> Array:
     return jnp.zeros((size,), jnp.int32)
 
 
-def _launch(kernel, operands, out_shape, grid, tiling: Tiling, steps: int, columns: int, counters, interpret, name):
-    """Runs `kernel` over grid (row blocks, column blocks) x tiling.splits. Returns the output,
-    or (output, counters) where `counters` is given (a split-K product needs it: `columns` is
-    then the partials' width, the kernel's weight columns)."""
+def _launch(
+    kernel, operands, out_shape, grid, tiling: Tiling, steps: int, columns: int, counters, interpret, name, spare
+):
+    """Runs `kernel` over grid (row blocks, column blocks) x tiling.splits, with `spare`'s
+    programs past the column blocks (`spare_products`). Returns the output, or (output,
+    counters) where `counters` is given (a split-K product needs it: `columns` is then the
+    partials' width, the kernel's weight columns), with spare's product last where given."""
     if tiling.splits < 1:
         raise ValueError(f"{name}: splits must be at least 1, got {tiling.splits}")
     splits = math.gcd(tiling.splits, steps)
-    kernel = functools.partial(kernel, split=_Split(splits, interpret))
-    params = dict(grid=(*grid, splits), compiler_params=tiling.compiler_params(), interpret=interpret, name=name)
-    if splits == 1:
-        out = pl.pallas_call(kernel, out_shape=out_shape, **params)(*operands)
-        return out if counters is None else (out, counters)
-    if counters is None:
-        raise ValueError(f"{name}: split-K (splits = {splits}) needs counters (decode_gemms.split_counters())")
-    tiles = grid[0] * grid[1]
-    if counters.ndim != 1 or counters.dtype != jnp.int32 or counters.shape[0] < tiles:
-        raise ValueError(
-            f"{name}: counters must be int32 [T] with T >= {tiles} output tiles, "
-            f"found {counters.dtype} {counters.shape}"
-        )
-    partials = jax.ShapeDtypeStruct((splits, grid[0] * ROWS, columns), jnp.float32)
-    counter_shape = jax.ShapeDtypeStruct(counters.shape, counters.dtype)
-    out, _, counters = pl.pallas_call(
-        kernel, out_shape=(out_shape, partials, counter_shape), input_output_aliases={len(operands): 2}, **params
-    )(*operands, counters)
-    return out, counters
+    kernel = functools.partial(kernel, split=_Split(splits, interpret, grid[1]))
+    outputs = [out_shape]
+    if splits > 1:
+        if counters is None:
+            raise ValueError(f"{name}: split-K (splits = {splits}) needs counters (decode_gemms.split_counters())")
+        tiles = grid[0] * grid[1]
+        if counters.ndim != 1 or counters.dtype != jnp.int32 or counters.shape[0] < tiles:
+            raise ValueError(
+                f"{name}: counters must be int32 [T] with T >= {tiles} output tiles, "
+                f"found {counters.dtype} {counters.shape}"
+            )
+        outputs += [
+            jax.ShapeDtypeStruct((splits, grid[0] * ROWS, columns), jnp.float32),
+            jax.ShapeDtypeStruct(counters.shape, counters.dtype),
+        ]
+        operands = [*operands, counters]
+    aliases = {len(operands) - 1: 2} if splits > 1 else {}
+    grid, spec, product = spare_products.extend(spare, (*grid, splits), 1, len(outputs), _block)
+    if spare is not None:
+        operands, outputs = [*operands, *spare_products.operands(spare)], [*outputs, product]
+    results = pl.pallas_call(
+        spare_products.with_spare(kernel, spec, len(grid)), out_shape=tuple(outputs), input_output_aliases=aliases,
+        grid=grid, compiler_params=tiling.compiler_params(), interpret=interpret, name=name,
+    )(*operands)
+    returned = [results[0]]
+    if splits > 1:
+        returned.append(results[2])
+    elif counters is not None:
+        returned.append(counters)
+    if spare is not None:
+        returned.append(results[-1])
+    return returned[0] if len(returned) == 1 else tuple(returned)
 
 
 def norm_matmul(
     x: Array, modulation: Array, w: Array, layer: Array | int, *, geglu: bool = False,
     rope: Rope | None = None, transposed: bool = False, tiling: Tiling = Tiling(), counters: Array | None = None,
-    interpret: bool = False,
-) -> Array | tuple[Array, Array]:
+    interpret: bool = False, spare: spare_products.SpareProduct | None = None,
+) -> Array | tuple[Array, ...]:
     """norm(x) @ w[layer]; or GeGLU, gelu_tanh(norm(x) @ W_gate) * (norm(x) @ W_up); or the
     q/k/v projection with RoPE applied to q and k and q scaled by H^-0.5.
 
     Args:
       x: [M, D], the rows of a cached call (B * T; the kernels are for few, 16 a program).
-      modulation: [L, M, 3D], each row's (scale, shift, gate); norm(x) = rms_normalize(x) *
-        (1 + scale) + shift (the gate is `matmul_residual`'s).
+      modulation: [L, M, 3D], each row's (scale, shift, gate), or one layer's [M, 3D];
+        norm(x) = rms_normalize(x) * (1 + scale) + shift (the gate is `matmul_residual`'s).
       w: [L, D, N], or [L, D, 2N] with geglu ([gate | up], the serving layout's `gate_up`);
         with rope, N = heads x H (the serving layout's `qkv_proj`: q heads, k heads, v heads).
       layer: the layer of `w` and `modulation`, an int or an int32 scalar (traced in a scan).
@@ -402,9 +434,11 @@ def norm_matmul(
       counters: `split_counters()` (or what the last product gave back); needed with
         tiling.splits > 1.
       interpret: run in Pallas's interpreter (any backend, slow), for checking on the CPU.
+      spare: a product for programs past the grid to make (`spare_products.SpareProduct`).
 
     Returns:
-      [M, N] in x's dtype; with counters, ([M, N], the counters, zeroed again).
+      [M, N] in x's dtype; with counters, ([M, N], the counters, zeroed again); with spare,
+      its product after them.
     """
     rows, width = x.shape[-2:]
     columns = _check("norm_matmul", x, modulation, w, width, width, transposed)
@@ -435,24 +469,26 @@ def norm_matmul(
     weight_columns = 2 * columns if geglu else columns
     return _launch(
         kernel, operands, out_shape, (_row_blocks(rows), blocks), tiling, width // block_k, weight_columns,
-        counters, interpret, f"norm_{epilogue}",
+        counters, interpret, f"norm_{epilogue}", spare,
     )
 
 
 def matmul_residual(
     h: Array, w: Array, x: Array, modulation: Array, layer: Array | int, *, transposed: bool = False,
     tiling: Tiling = Tiling(), counters: Array | None = None, interpret: bool = False,
-) -> Array | tuple[Array, Array]:
+    spare: spare_products.SpareProduct | None = None,
+) -> Array | tuple[Array, ...]:
     """x + gate * (h @ w[layer]), the gate the last third of modulation[layer]'s rows.
 
     Args:
       h: [M, F]; w: [L, F, D] (transposed: [L, D, F]); x: [M, D] (the residual stream);
-      modulation [L, M, 3D].
-      layer, transposed, tiling, counters, interpret: as `norm_matmul` (block_k divides F,
-        block_n D).
+      modulation [L, M, 3D], or one layer's [M, 3D].
+      layer, transposed, tiling, counters, interpret, spare: as `norm_matmul` (block_k divides
+        F, block_n D).
 
     Returns:
-      [M, D] in x's dtype; with counters, ([M, D], the counters, zeroed again).
+      [M, D] in x's dtype; with counters, ([M, D], the counters, zeroed again); with spare,
+      its product after them.
     """
     rows, width = x.shape
     columns = _check("matmul_residual", x, modulation, w, h.shape[-1], width, transposed)
@@ -467,5 +503,5 @@ def matmul_residual(
     return _launch(
         kernel, (_layer(layer), h, w, x, modulation), jax.ShapeDtypeStruct((rows, width), x.dtype),
         (_row_blocks(rows), width // block_n), tiling, h.shape[1] // block_k, width, counters, interpret,
-        "matmul_residual",
+        "matmul_residual", spare,
     )

@@ -33,7 +33,8 @@ from ravel_jax.models.decode_gemms import (
     LAYER_TILINGS, RMS_EPS, ROPE_MAX_WAVELENGTH, Rope, matmul_residual, norm_matmul, split_counters,
 )
 from ravel_jax.models.linear import Dense, lecun_normal, zeros
-from ravel_jax.models.scan import scan_layer_range, scan_layers
+from ravel_jax.models.scan import scan_layer_range, scan_layers, take_layers
+from ravel_jax.models.spare_products import SpareProduct
 
 Array = jax.Array
 
@@ -93,6 +94,30 @@ class Modulation(NamedTuple):
     final: Array
 
 
+class AheadModulations(NamedTuple):
+    """An adaRMS expert's modulations as the pallas_layers layers make them, on their kernels'
+    spare programs (`ravel_jax.models.spare_products`): `rows` the conditioning [B * T, C] in
+    the activation dtype, and the pre-attention and pre-ffw norms' Dense stacks (kernel
+    [L, C, 3D], bias [L, 3D]). Layer l's q/k/v projection makes its pre-ffw modulation, its
+    output projection layer l + 1's pre-attention one (`Layers.cached_layer`)."""
+
+    rows: Array
+    attention_kernel: Array
+    attention_bias: Array
+    ffw_kernel: Array
+    ffw_bias: Array
+
+
+class CachedModulation(NamedTuple):
+    """A pallas_layers layer's modulation rows: the (pre-attention, pre-ffw) stacks [L, B * T,
+    3D] with `ahead` None; or, with `ahead`, this layer's pre-attention rows [B * T, 3D] (its
+    pre-ffw rows None, made by its q/k/v projection)."""
+
+    attention: Array
+    ffw: Array | None
+    ahead: AheadModulations | None = None
+
+
 def rms_normalize(x: Array) -> Array:
     """x / sqrt(mean(x^2) + eps), computed in float32; returns float32."""
     var = jnp.mean(jnp.square(x.astype(jnp.float32)), axis=-1, keepdims=True)
@@ -123,7 +148,8 @@ class AdaRMSNorm(nnx.Module):
 
     The modulation depends on the conditioning only, so `Gemma` computes it for every layer of
     a stack in one batched GEMM before the layers run (`modulation`), and each layer's norm
-    takes its slice (`__call__`).
+    takes its slice (`__call__`). A cached call of the pallas_layers layers instead has each
+    layer's kernels make it on their spare programs (`AheadModulations`).
     """
 
     def __init__(self, width: int, cond_width: int, *, rngs: nnx.Rngs, stack: tuple[int, ...] = ()):
@@ -397,7 +423,7 @@ class Layers(nnx.Module):
             out.append(gated_residual(x, self._part("mlp", i)(y), gate))
         return out, kv
 
-    def cached_layer(self, index, xs, positions, mask, modulation_rows, cache: LayerCache, counters):
+    def cached_layer(self, index, xs, positions, mask, modulation: CachedModulation, cache: LayerCache, counters):
         """Layer `index` of a cached call with one expert present, as six Pallas kernels: the
         normed q/k/v projection with RoPE, `decode_attention_qkv`'s two (reading q, k and v in
         the projection's rows), the output projection with its gated residual, the normed GeGLU
@@ -405,10 +431,13 @@ class Layers(nnx.Module):
         Called on the whole stack (not a slice), so that the kernels read the layer's weights in
         place.
 
-        xs: per expert, [B, T, D] for the one present, None for the others; modulation_rows:
-        that expert's (pre-attention, pre-ffw) modulation stacks [L, B * T, 3D]
-        (`cached_modulation_rows`); counters: the split-K products' tile counters
-        (`decode_gemms.split_counters`). Returns (new xs, this layer's k, v, counters).
+        xs: per expert, [B, T, D] for the one present, None for the others; modulation: that
+        expert's modulation stacks (`cached_modulation_rows`), or this layer's pre-attention
+        rows with `AheadModulations`, whose pre-ffw rows the q/k/v projection then makes and
+        whose next layer's pre-attention rows the output projection makes; counters: the split-K
+        products' tile counters (`decode_gemms.split_counters`). Returns (new xs, this layer's
+        k, v, counters, the next layer's pre-attention rows [B * T, 3D] or None without ahead;
+        past the last layer their values mean nothing).
         """
         (i,) = [i for i, x in enumerate(xs) if x is not None]
         suffix = "" if i == 0 else f"_{i}"
@@ -427,26 +456,54 @@ class Layers(nnx.Module):
         x = xs[i]
         b, t, width = x.shape
         rows = x.reshape(b * t, width)
-        attention_rows, ffw_rows = modulation_rows
+        attention_rows, ffw_rows, ahead = modulation
+        qkv_spare = out_spare = None
+        if ahead is not None:
+            qkv_spare = SpareProduct(ahead.rows, ahead.ffw_kernel, ahead.ffw_bias, offset=0)
+            out_spare = SpareProduct(ahead.rows, ahead.attention_kernel, ahead.attention_bias, offset=1)
         heads = qkv_proj.w.shape[-1] // attn.head_dim - 2 * attn.num_kv_heads
         rope = Rope(positions.reshape(b * t), attn.head_dim, heads, attn.num_kv_heads)
 
         def kernel(product):  # the product's tiling (decode_gemms.LAYER_TILINGS) and the mode
             return dict(tiling=LAYER_TILINGS[product], counters=counters, interpret=attn.interpret)
 
-        projected, counters = norm_matmul(rows, attention_rows, qkv_proj.w[...], index, rope=rope, **kernel("qkv"))
+        projected, counters, *made = norm_matmul(
+            rows, attention_rows, qkv_proj.w[...], index, rope=rope, spare=qkv_spare, **kernel("qkv")
+        )
+        if ahead is not None:
+            (ffw_rows,) = made
         projected = projected.reshape(b, t, -1)
         encoded = decode_attention_qkv(projected, cache.stack, cache.layer, mask, heads, interpret=attn.interpret)
         k, v = jnp.split(projected.reshape(b, t, -1, attn.head_dim)[:, :, heads:], 2, axis=2)
         out_w = attn._out(i).w[...]
         out_w = out_w.reshape(out_w.shape[0], -1, out_w.shape[-1])  # [L, N H, D]
         encoded = encoded.reshape(b * t, -1)
-        rows, counters = matmul_residual(encoded, out_w, rows, attention_rows, index, **kernel("out"))
+        rows, counters, *made = matmul_residual(
+            encoded, out_w, rows, attention_rows, index, spare=out_spare, **kernel("out")
+        )
+        next_attention_rows = made[0] if ahead is not None else None
         hidden, counters = norm_matmul(rows, ffw_rows, mlp.gate_up[...], index, geglu=True, **kernel("gate_up"))
         rows, counters = matmul_residual(hidden, mlp.linear[...], rows, ffw_rows, index, **kernel("down"))
         out = list(xs)
         out[i] = rows.reshape(b, t, width)
-        return out, KVCache.stack(k, v), counters
+        return out, KVCache.stack(k, v), counters, next_attention_rows
+
+    def ahead_modulations(self, i: int, rows: int, cond: Array, dtype) -> tuple[AheadModulations, Array]:
+        """Expert i's `AheadModulations` for conditioning cond [B, C] (broadcast over the
+        tokens) or [B, T, C] flattened to `rows` = B * T, and layer 0's pre-attention rows
+        [B * T, 3D], which XLA makes (`AdaRMSNorm.modulation` of that layer)."""
+        attention, ffw = self._part("pre_attention_norm", i), self._part("pre_ffw_norm", i)
+        if not isinstance(attention, AdaRMSNorm):
+            raise ValueError(f"expert {i} has plain RMSNorms: it takes no conditioning")
+        cond = cond.astype(dtype)
+        if cond.ndim == 2:
+            cond = jnp.broadcast_to(cond[:, None], (cond.shape[0], rows // cond.shape[0], cond.shape[1]))
+        cond = cond.reshape(rows, cond.shape[-1])
+        ahead = AheadModulations(
+            cond, attention.Dense_0.kernel[...], attention.Dense_0.bias[...], ffw.Dense_0.kernel[...],
+            ffw.Dense_0.bias[...],
+        )
+        return ahead, take_layers(attention, 0).modulation(cond, dtype)
 
     def cached_modulation_rows(self, i: int, rows: int, modulation: Modulation | None):
         """Expert i's (pre-attention, pre-ffw) norms as `decode_gemms` stacks [L, rows, 3D]:
@@ -549,41 +606,56 @@ class Gemma(nnx.Module):
         xs = [None if x is None else x.astype(self.dtype) for x in xs]
         modulations = list(modulations) if modulations is not None else [None] * len(xs)
         conds = list(conds) if conds is not None else [None] * len(xs)
+        present = [i for i, x in enumerate(xs) if x is not None]
+        fused = cache is not None and self.layers.attn.implementation == "pallas_layers"
+        if fused and len(present) != 1:
+            raise ValueError(f"attention 'pallas_layers': a cached call runs one expert, found {len(present)}")
+        ahead = first_rows = None
         for i, (x, cond, modulation) in enumerate(zip(xs, conds, modulations)):
             if cond is not None and modulation is not None:
                 raise ValueError(f"expert {i}: give its conditioning or its modulation, not both")
             if x is not None and modulation is None and cond is not None:
-                # Every layer's modulation up front, one batched GEMM per norm.
-                modulations[i] = self.modulation(i, cond)
+                if fused:
+                    # The layers' kernels make their norms' modulations; XLA the final norm's.
+                    b, t = x.shape[:2]
+                    ahead, first_rows = self.layers.ahead_modulations(i, b * t, cond, self.dtype)
+                    final = self._final_norm(i).modulation(cond, self.dtype)
+                    modulations[i] = Modulation(None, None, final)
+                else:
+                    # Every layer's modulation up front, one batched GEMM per norm.
+                    modulations[i] = self.modulation(i, cond)
         # The per-layer slices travel with the cache as scan inputs.
         layer_modulations = [
             None if x is None or m is None else (m.pre_attention, m.pre_ffw)
             for x, m in zip(xs, modulations)
         ]
 
-        present = [i for i, x in enumerate(xs) if x is not None]
         fused_rows = None
-        if cache is not None and self.layers.attn.implementation == "pallas_layers":
-            if len(present) != 1:
-                raise ValueError(
-                    f"attention 'pallas_layers': a cached call runs one expert, found {len(present)}"
-                )
+        if fused:
             (i,) = present
             b, t = xs[i].shape[:2]
-            fused_rows = self.layers.cached_modulation_rows(i, b * t, modulations[i])
-            # The split-K products' tile counters ride last in the carry, zeroed once a call.
-            xs = [*xs, split_counters()]
+            # The split-K products' tile counters ride in the carry, zeroed once a call; with
+            # `ahead`, then the layer's pre-attention rows, each layer making the next's.
+            if ahead is not None:
+                xs = [*xs, split_counters(), first_rows]
+            else:
+                fused_rows = self.layers.cached_modulation_rows(i, b * t, modulations[i])
+                xs = [*xs, split_counters()]
+        carried = 2 if ahead is not None else 1  # the carry's entries after the streams, when fused
 
         def body(layer, carry, per_layer):
             index, layer_modulations = per_layer
             layer_cache = None if cache is None else LayerCache(cache.kv, index)
-            if fused_rows is not None:
+            if fused:
                 # The whole stack, closed over: the kernels index it by layer.
-                *streams, counters = carry
-                streams, kv, counters = self.layers.cached_layer(
-                    index, streams, positions, mask, fused_rows, layer_cache, counters
+                streams, (counters, *rows) = carry[:-carried], carry[-carried:]
+                modulation = (
+                    CachedModulation(rows[0], None, ahead) if ahead is not None else CachedModulation(*fused_rows)
                 )
-                return [*streams, counters], kv
+                streams, kv, counters, next_rows = self.layers.cached_layer(
+                    index, streams, positions, mask, modulation, layer_cache, counters
+                )
+                return [*streams, counters, *([next_rows] if ahead is not None else [])], kv
             return layer(carry, positions, mask, layer_modulations, layer_cache)
 
         # A NumPy constant, not an iota: XLA folds a constant's slices, and each layer's index
@@ -593,16 +665,18 @@ class Gemma(nnx.Module):
             xs, kv = self._scan_with_adapters(body, xs, per_layer, adapters, remat)
         else:
             xs, kv = scan_layers(self.layers, body, xs, per_layer, remat=remat, unroll=self.unroll)
-        if fused_rows is not None:
-            xs = xs[:-1]
+        if fused:
+            xs = xs[:-carried]
         outs = []
         for i, x in enumerate(xs):
             if x is None:
                 outs.append(None)
                 continue
-            norm = getattr(self, "final_norm" if i == 0 else f"final_norm_{i}")
-            outs.append(norm(x, None if modulations[i] is None else modulations[i].final)[0])
+            outs.append(self._final_norm(i)(x, None if modulations[i] is None else modulations[i].final)[0])
         return outs, kv
+
+    def _final_norm(self, i: int):
+        return getattr(self, "final_norm" if i == 0 else f"final_norm_{i}")
 
     def modulation(self, i: int, cond: Array, dtype=None, *, bias: bool = True) -> Modulation:
         """Expert i's adaRMS modulations for conditioning cond [*lead, C], in `dtype` (default:
@@ -613,7 +687,7 @@ class Gemma(nnx.Module):
         norms = [
             getattr(self.layers, f"pre_attention_norm{suffix}"),
             getattr(self.layers, f"pre_ffw_norm{suffix}"),
-            getattr(self, f"final_norm{suffix}"),
+            self._final_norm(i),
         ]
         return Modulation(*(norm.modulation(cond, dtype, bias=bias) for norm in norms))
 
