@@ -8,16 +8,18 @@ kernels of its CUDA graph (139) decides the lever: fewer leaves, or a step split
 executables whose dispatches overlap the GPU's work on the one before. Each variant here is
 timed as the step is, each call's outputs freed before the next:
 
-  rolling_step     the step itself (pi0.5 size, bf16, serving layout, --attention)
+  rolling_step     the step itself (pi0.5 size, bf16, serving layout, --attention), over the
+                   whole params
+  rolling_step_step_params   the same over `RollingPolicy.step_params` (the part it reads)
   step_args_noop   one kernel over the step's arguments (x + 1 of the state's buffer)
   one_arg_noop     one kernel over one small array
   chain_N          N small matrix products in a row over one small array, each its own kernel
                    (for N in --chains)
 
-A second table gives the step's tails (P50, P95, P99, max of --tail-repeats calls) of dispatch
-and wall time: as started, with Python's garbage collector stopped (`gc.disable`), and with it
-stopped and the calling thread pinned to one CPU, to tell how much of a slow call is the
-host's and what of the host's.
+A second table gives the step's tails over its step_params (P50, P95, P99, max of
+--tail-repeats calls) of dispatch and wall time: as started, with Python's garbage collector
+stopped (`gc.disable`), and with it stopped and the calling thread pinned to one CPU, to tell
+how much of a slow call is the host's and what of the host's.
 
   python benchmarks/bench_dispatch.py --attention pallas_layers --results benchmarks/RESULTS.md
 """
@@ -86,17 +88,23 @@ def main(argv=None) -> None:
     delta = temporal_offset(jnp.array([3]), 10)
     carry = {"state": policy.init_state(jax.random.key(0), 1)}
 
-    def step():
-        actions, carry["state"] = policy.rolling_step(policy.params, carry["state"], context, delta, obs.state)
+    step_params = policy.step_params(policy.params)
+
+    def step(params):
+        actions, carry["state"] = policy.rolling_step(params, carry["state"], context, delta, obs.state)
         return actions
 
-    step_args = lambda: (policy.params, carry["state"], context, delta, obs.state)  # noqa: E731
+    step_args = lambda params=policy.params: (params, carry["state"], context, delta, obs.state)  # noqa: E731
     step_leaves = len(jax.tree.leaves(step_args()))
     noop = jax.jit(lambda params, state, context, delta, robot_state: state.x + 1)
     one_arg = jax.jit(lambda x: x + 1)
     x, w = jnp.ones((16, 128), jnp.float32), jnp.eye(128, dtype=jnp.float32)
     variants = [
-        ("rolling_step", step, step_leaves, kernels_of(policy.rolling_step, *step_args())),
+        ("rolling_step", lambda: step(policy.params), step_leaves, kernels_of(policy.rolling_step, *step_args())),
+        (
+            "rolling_step_step_params", lambda: step(step_params), len(jax.tree.leaves(step_args(step_params))),
+            kernels_of(policy.rolling_step, *step_args(step_params)),
+        ),
         ("step_args_noop", lambda: noop(*step_args()), step_leaves, kernels_of(noop, *step_args())),
         ("one_arg_noop", lambda: one_arg(x), 1, kernels_of(one_arg, x)),
     ]
@@ -120,7 +128,7 @@ def main(argv=None) -> None:
         if pin:  # this thread only (jax's own threads keep theirs)
             os.sched_setaffinity(0, {min(cpus)})
         try:
-            dispatches, walls = timed(step, args.tail_repeats)
+            dispatches, walls = timed(lambda: step(step_params), args.tail_repeats)
         finally:
             gc.enable()
             os.sched_setaffinity(0, cpus)

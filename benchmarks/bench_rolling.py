@@ -262,24 +262,26 @@ def main(argv=None) -> None:
     context = jax.block_until_ready(policy.encode_context(params, obs))
     prefix_tokens, prefix_mask, _ = jax.block_until_ready(embed_prefix(params, obs))
     holder = {"state": policy.init_state(jax.random.key(2), 1)}
-    table = jax.block_until_ready(policy.modulation_table(params, 0.0, 1000))
+    # The steps take the part of params that they read, as a control loop passes them.
+    step_params = policy.step_params(params)
+    table = jax.block_until_ready(policy.modulation_table(step_params, 0.0, 1000))
     p = jnp.array([3], jnp.int32)
 
     def step():
         actions, holder["state"] = policy.rolling_step(
-            params, holder["state"], context, delta, obs.state
+            step_params, holder["state"], context, delta, obs.state
         )
         actions.block_until_ready()
 
     def step_table():
         actions, holder["state"] = policy.rolling_step_table(
-            params, table, holder["state"], context, p, obs.state
+            step_params, table, holder["state"], context, p, obs.state
         )
         actions.block_until_ready()
 
     def first_action_rolling():
         ctx = policy.encode_context(params, obs)
-        actions, holder["state"] = policy.rolling_step(params, holder["state"], ctx, delta, obs.state)
+        actions, holder["state"] = policy.rolling_step(step_params, holder["state"], ctx, delta, obs.state)
         actions.block_until_ready()
 
     def sync_rolling():
@@ -302,11 +304,11 @@ def main(argv=None) -> None:
         ),
         "rolling_step": lambda: (
             timed(step, args.repeats),
-            cost((policy.rolling_step, (params, holder["state"], context, delta, obs.state))),
+            cost((policy.rolling_step, (step_params, holder["state"], context, delta, obs.state))),
         ),
         "rolling_step_table": lambda: (
             timed(step_table, args.repeats),
-            cost((policy.rolling_step_table, (params, table, holder["state"], context, p, obs.state))),
+            cost((policy.rolling_step_table, (step_params, table, holder["state"], context, p, obs.state))),
         ),
         "denoise_10": lambda: (
             timed(lambda: block(policy.denoise_chunk(params, context, obs.state, noise)), args.prefill_repeats),

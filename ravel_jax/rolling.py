@@ -32,6 +32,7 @@ functions of (params, ...) made by `RollingPolicy`; all shapes are fixed, so eac
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -325,6 +326,26 @@ class JitWithOptions:
         return self.called._cache_size()
 
 
+def prefill_only(path: tuple[str, ...]) -> bool:
+    """Whether the parameter at `path` (keys of `policy.params`) is read by the prefill alone:
+    SigLIP, the token embedding, and the VLM expert's layers and final norm (the LLM's leaves
+    without the action expert's `_1` suffix anywhere on their path). A cached call runs the
+    action expert alone."""
+    if path[:2] == ("PaliGemma", "img") or path[:3] == ("PaliGemma", "llm", "embedder"):
+        return True
+    return path[:2] == ("PaliGemma", "llm") and not any(key.endswith("_1") for key in path[2:])
+
+
+def without_prefill_only(tree: dict, path: tuple[str, ...] = ()) -> dict | None:
+    """`tree` (a nested dict like `policy.params`) without the leaves `prefill_only` names, and
+    without the dicts that leaves empty (None where nothing is left)."""
+    if not isinstance(tree, dict):
+        return None if prefill_only(path) else tree
+    kept = {key: without_prefill_only(value, (*path, str(key))) for key, value in tree.items()}
+    kept = {key: value for key, value in kept.items() if value is not None}
+    return kept or None
+
+
 def default_prefill_gemms(layout: str) -> str:
     """The serving layout's prefill takes "cublas", measured faster; the stacked layout keeps
     XLA's own choice ("autotuned"), openpi's compilation."""
@@ -351,6 +372,14 @@ class RollingPolicy:
       modulation_table(params, delta0, max_offset) -> ModulationTable          (pi0.5)
       rolling_step_table(params, table, state, context, p, robot_state, fop_obs=None)
           -> (actions [B, h, A], new_state)
+      step_params(params) -> the part of params that a cached call reads
+
+    The functions after the prefill (rolling_step, synchronous_updates, denoise_chunk,
+    modulation_table, rolling_step_table) also take `step_params(params)` in place of params:
+    the action expert's weights and the heads around it, without SigLIP, the embedding and the
+    VLM expert. Each argument leaf costs the host about 0.67 us of dispatch a call on an H100
+    host (benchmarks/RESULTS.md, part U), and at pi0.5 size that leaves out 27 of the step's 58.
+    The leaves left out enter the traced model as shapes only, so a read of one fails the trace.
 
     `delta` is [B] float32 (`temporal_offset`) for a model with offset conditioning and must be
     None for one without. `rolling_step_table` is `rolling_step` reading the adaRMS modulations
@@ -417,10 +446,19 @@ class RollingPolicy:
         # merge() rebuilds the State from the dict's leaves, so both must list them in one order.
         self._state_treedef = jax.tree.structure(state)
         self._params_treedef = jax.tree.structure(self.params)
+        # step_params' structure, and per leaf of params the shape that stands in for it where
+        # step_params leaves it out (None where it keeps it).
+        self._step_treedef = jax.tree.structure(without_prefill_only(self.params))
+        self._stand_ins = [
+            jax.ShapeDtypeStruct(leaf.shape, leaf.dtype)
+            if prefill_only(tuple(str(getattr(key, "key", key)) for key in path)) else None
+            for path, leaf in jax.tree_util.tree_flatten_with_path(self.params)[0]
+        ]
         if any(a is not b for a, b in zip(jax.tree.leaves(self.params), jax.tree.leaves(state), strict=True)):
             raise ValueError("RollingPolicy: the model's state does not flatten like its pure dict")
         uses_offset = model_config.offset_conditioning
         merge = self.merge
+        merge_step = functools.partial(self.merge, step_params=True)
 
         def encode_context(params, obs) -> PrefixContext:
             return merge(params).prefill(obs)
@@ -433,7 +471,7 @@ class RollingPolicy:
             return jax.tree.map(jnp.copy, context)
 
         def rolling_step(params, state, context, delta, robot_state, fop_obs=None):
-            return rolling_update(merge(params), config, state, context, robot_state, delta, fop_obs)
+            return rolling_update(merge_step(params), config, state, context, robot_state, delta, fop_obs)
 
         def synchronous_updates(params, state, context, robot_state, delta0):
             """The K updates of the synchronous protocol, p = 0..K-1, against one context.
@@ -443,7 +481,7 @@ class RollingPolicy:
             (so, as in `rolling_step_table`, a state with a slot time off the grid k / K, which
             no rolling update makes, gives NaN actions).
             """
-            model = merge(params)
+            model = merge_step(params)
             batch = robot_state.shape[0]
             table = None
             if model_config.pi05:
@@ -471,16 +509,16 @@ class RollingPolicy:
 
         def denoise_chunk(params, context, robot_state, noise):
             """The baseline's K full-chunk Euler steps against one context, absolute actions."""
-            actions = merge(params).denoise(context, robot_state, noise, num_steps=config.num_slots)
+            actions = merge_step(params).denoise(context, robot_state, noise, num_steps=config.num_slots)
             return to_absolute(config.relative_dims, actions, robot_state.astype(jnp.float32))
 
         def modulation_table(params, delta0, max_offset):
             return build_modulation_table(
-                merge(params), config, delta0, max_offset if uses_offset else None
+                merge_step(params), config, delta0, max_offset if uses_offset else None
             )
 
         def rolling_step_table(params, table, state, context, p, robot_state, fop_obs=None):
-            model = merge(params)
+            model = merge_step(params)
             return rolling_update(model, config, state, context, robot_state, p, fop_obs, table)
 
         self.prefill_gemms = prefill_gemms
@@ -510,15 +548,33 @@ class RollingPolicy:
         as in `synchronous_chunk`."""
         return self.denoise_chunk(params, self.encode_context(params, obs), obs.state, noise)
 
-    def merge(self, params: dict) -> Pi0:
-        """The model (in the policy's layout) over `params`, a tree like `policy.params`."""
+    def step_params(self, params: dict) -> dict:
+        """The part of `params` (a tree like `policy.params`) that the functions after the
+        prefill read, as a new dict over the same arrays (see the class docstring)."""
+        self._check_structure(params, step_params=False)
+        return without_prefill_only(params)
+
+    def merge(self, params: dict, step_params: bool = False) -> Pi0:
+        """The model (in the policy's layout) over `params`, a tree like `policy.params`; with
+        step_params, `step_params(...)`'s tree is taken too, the leaves it lacks entering as
+        their shapes (jax.ShapeDtypeStruct), so that reading one fails."""
         leaves, treedef = jax.tree.flatten(params)
-        if treedef != self._params_treedef:
-            raise ValueError(
-                "params does not have the structure of this policy's params (policy.params, "
-                f"{self._params_treedef.num_leaves} arrays); got {treedef.num_leaves} arrays"
-            )
+        if step_params and treedef == self._step_treedef:
+            given = iter(leaves)
+            leaves = [next(given) if stand_in is None else stand_in for stand_in in self._stand_ins]
+        else:
+            self._check_structure(params, step_params)
         return nnx.merge(self.graphdef, jax.tree.unflatten(self._state_treedef, leaves))
+
+    def _check_structure(self, params: dict, step_params: bool) -> None:
+        treedef = jax.tree.structure(params)
+        if treedef == self._params_treedef:
+            return
+        also = f" or of its step_params ({self._step_treedef.num_leaves} arrays)" if step_params else ""
+        raise ValueError(
+            f"params does not have the structure of this policy's params (policy.params, "
+            f"{self._params_treedef.num_leaves} arrays){also}; got {treedef.num_leaves} arrays"
+        )
 
     def init_state(self, rng: Array, batch: int, state: Array | None = None) -> RollingState:
         return init_rolling_state(rng, batch, self.config, self.model_config.action_dim, state)

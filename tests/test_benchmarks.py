@@ -212,8 +212,12 @@ def test_bench_dispatch_times_the_step_beside_calls_of_its_leaves_and_of_many_ke
         assert 0 < float(row["dispatch P50"]) <= float(row["dispatch max"])
         assert float(row["dispatch P50"]) <= float(row["wall P50"]) <= float(row["wall P95"]) <= float(row["wall max"])
     rows = {row["variant"]: row for row in table}
-    assert list(rows) == ["rolling_step", "step_args_noop", "one_arg_noop", "chain_1", "chain_20"]
+    assert list(rows) == [
+        "rolling_step", "rolling_step_step_params", "step_args_noop", "one_arg_noop", "chain_1", "chain_20"
+    ]
     assert rows["step_args_noop"]["argument leaves"] == rows["rolling_step"]["argument leaves"]
+    assert int(rows["rolling_step_step_params"]["argument leaves"]) < int(rows["rolling_step"]["argument leaves"])
+    assert rows["rolling_step_step_params"]["kernels"] == rows["rolling_step"]["kernels"]
     assert int(rows["rolling_step"]["argument leaves"]) > 40 and rows["one_arg_noop"]["argument leaves"] == "1"
     assert rows["step_args_noop"]["kernels"] == rows["one_arg_noop"]["kernels"] == "1"
     assert int(rows["chain_20"]["kernels"]) >= 20 > int(rows["chain_1"]["kernels"])

@@ -406,3 +406,73 @@ def test_modulation_table_needs_pi05_and_max_offset_with_offsets(models):
         build_modulation_table(with_offset, RollingConfig(5, 2))
     with pytest.raises(ValueError, match="max_offset is needed exactly when"):
         build_modulation_table(base, RollingConfig(5, 2), max_offset=3)
+
+
+@pytest.mark.parametrize(
+    "variant,layout", [("pi05", "stacked"), ("pi05", "serving"), ("pi0", "serving"), ("fop", "stacked")]
+)
+def test_step_params_run_every_function_after_the_prefill_as_the_whole_params_do(variant, layout, random_model):
+    """step_params leaves out SigLIP, the embedding and the VLM expert (here pi0.5 with
+    offsets, pi0 with its state token, and FOP), and each function after the prefill gives
+    bit for bit what the whole params give; the prefill refuses it."""
+    from ravel_jax.config import FopConfig
+    from ravel_jax.models.fop import FopObservation
+
+    fop = FopConfig(widths=(8, 16), depths=(1, 1), image_size=32, layers=(1,), num_heads=4)
+    config = {
+        "pi05": fixture_config(dtype="float32", offset_conditioning=True),
+        "pi0": fixture_config(dtype="float32").replace(pi05=False),
+        "fop": fixture_config(dtype="float32", offset_conditioning=True, fop=fop),
+    }[variant]
+    policy = RollingPolicy(random_model(config), RollingConfig(num_slots=5, actions_per_slot=2), layout)
+    params = policy.params
+    step_params = policy.step_params(params)
+    kept = {jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_flatten_with_path(step_params)[0]}
+    assert not any("'img'" in p or "'embedder'" in p or "_1'" not in p and "'llm'" in p for p in kept)
+    assert any("'fop'" in p for p in kept) == (variant == "fop")
+    assert 0 < len(kept) < len(jax.tree.leaves(params))
+    obs = random_observation(config, 1)
+    context = policy.encode_context(params, obs)
+    offset = temporal_offset(jnp.array([2]), 5) if config.offset_conditioning else None
+    fop_obs = None
+    if variant == "fop":
+        images = {k: jnp.full((1, 32, 32, 3), 0.25) for k in config.image_keys}
+        fop_obs = FopObservation(images, obs.state)
+    state = policy.init_state(jax.random.key(0), 1)
+    noise = jax.random.normal(jax.random.key(5), (1, config.action_horizon, config.action_dim))
+    runs = {}
+    for name, tree in (("whole", params), ("step", step_params)):
+        step = policy.rolling_step(tree, jax.tree.map(jnp.copy, state), context, offset, obs.state, fop_obs)
+        runs[name] = list(step)
+        if variant != "fop":  # (the chunks take no current observation)
+            runs[name].append(policy.denoise_chunk(tree, context, obs.state, noise))
+            runs[name].append(policy.synchronous_updates(tree, jax.tree.map(jnp.copy, state), context, obs.state, 0.0))
+        if config.pi05:
+            table = policy.modulation_table(tree, 0.0, 4)
+            p = jnp.array([2]) if config.offset_conditioning else None
+            runs[name].append(policy.rolling_step_table(tree, table, jax.tree.map(jnp.copy, state), context, p, obs.state, fop_obs))
+    whole, part = (jax.tree.leaves(runs[name]) for name in ("whole", "step"))
+    assert len(whole) == len(part) > 3
+    for a, b in zip(whole, part):
+        if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):  # the states' noise keys
+            a, b = jax.random.key_data(a), jax.random.key_data(b)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match=rf"structure of this policy's params .* got {len(kept)} arrays"):
+        policy.encode_context(step_params, obs)
+
+
+def test_a_cached_call_that_read_a_left_out_leaf_fails_its_trace(models, monkeypatch):
+    """The leaves step_params leaves out enter the model as shapes only: were the rule to leave
+    out a leaf that the step reads, the step would fail, not run on something else."""
+    import ravel_jax.rolling as rolling_module
+
+    base, _ = models
+    rule = rolling_module.prefill_only
+    monkeypatch.setattr(rolling_module, "prefill_only", lambda path: rule(path) or path[0] == "action_in_proj")
+    policy = RollingPolicy(base, RollingConfig(num_slots=10))
+    obs = random_observation(base.config, 0)
+    context = policy.encode_context(policy.params, obs)
+    with pytest.raises(TypeError, match="ShapeDtypeStruct"):
+        policy.rolling_step(policy.step_params(policy.params), policy.init_state(jax.random.key(0), 1), context, None, obs.state)
+    with pytest.raises(ValueError, match=r"or of its step_params \(\d+ arrays\); got 3 arrays"):
+        policy.rolling_step({"a": 1, "b": 2, "c": 3}, policy.init_state(jax.random.key(0), 1), context, None, obs.state)

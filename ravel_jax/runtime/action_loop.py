@@ -149,6 +149,7 @@ class ActionLoop:
         self._held_since: int | None = None
         self._ticks = 0
         self._step_params = kernels.step_params(config.delta0, config.max_offset)
+        self._tick_params = kernels.tick_params(self._step_params)
 
     def _default_encoder(self) -> Callable[[Observation], Any]:
         kernels = self.kernels
@@ -226,16 +227,15 @@ class ActionLoop:
             )
             self._held_since = None
         offset = self.kernels.offset(p, newest.obs.batch_size, self.config.delta0)
-        step_params = self._step_params
         if finishing:
             actions, self._state, context = self.kernels.finishing_tick(
-                *step_params, job.carry, job.source.obs, self._state, offset, newest.obs.state,
+                *self._tick_params, job.carry, job.source.obs, self._state, offset, newest.obs.state,
                 newest.fop_obs,
             )
             self._finish_piece(job, context)
         else:
             actions, self._state = self.kernels.step(
-                *step_params, self._state, published.context, offset, newest.obs.state,
+                *self._step_params, self._state, published.context, offset, newest.obs.state,
                 newest.fop_obs,
             )
             if job is not None:

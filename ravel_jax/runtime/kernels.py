@@ -9,18 +9,21 @@
                                                                   interleaved design runs it
                                                                   after the tick's step, and
                                                                   while the loop holds)
-    finishing_tick(*step_params, carry, obs, state, offset, robot_state, fop_obs)
+    finishing_tick(*tick_params, carry, obs, state, offset, robot_state, fop_obs)
         -> (actions [B, h, A], state, PrefixContext)            the last piece, then the rolling
                                                                   update against the context it
                                                                   just finished (offset: that
                                                                   context's)
 
-`step_params(delta0, max_offset)` gives the leading arguments of `step` and `finishing_tick` for
-one loop, and `offset(p, batch, delta0)` the offset argument for a context p control steps old:
-with modulation "dense" they are (params,) and delta = p / K + delta0 [B] float32; with "table"
-(pi0.5) they are (params, the loop's ModulationTable, built once for its delta0 and max_offset)
-and p itself [B] int32, and the step reads the adaRMS modulations from the table instead of
-their weights (`ravel_jax.rolling.ModulationTable`).
+`step_params(delta0, max_offset)` gives the leading arguments of `step` for one loop,
+`tick_params(step_params)` those of `finishing_tick`, and `offset(p, batch, delta0)` the offset
+argument for a context p control steps old: with modulation "dense" they are (params,) and
+delta = p / K + delta0 [B] float32; with "table" (pi0.5) they are (params, the loop's
+ModulationTable, built once for its delta0 and max_offset) and p itself [B] int32, and the step
+reads the adaRMS modulations from the table instead of their weights
+(`ravel_jax.rolling.ModulationTable`). The step's params are `RollingPolicy.step_params`' (the
+part a cached call reads: fewer argument leaves to dispatch), the finishing tick's the whole,
+since it runs the prefill's last piece too.
 
 Piece 0 starts a fresh carry (its `carry` argument is ignored: pass None). The rolling state and
 the carry (except into the last piece) are donated; a context is never donated, so a published
@@ -119,12 +122,18 @@ class RuntimeKernels:
         self._only = [make_only(i) for i in range(len(self.pieces))]
 
     def step_params(self, delta0: float = 0.0, max_offset: int = 0) -> tuple:
-        """The leading arguments of `step` and `finishing_tick` for a loop at offset bias delta0
-        that holds past max_offset control steps: (params,), or (params, ModulationTable)."""
+        """The leading arguments of `step` for a loop at offset bias delta0 that holds past
+        max_offset control steps: (step params,), or (step params, ModulationTable)."""
+        step_params = self.policy.step_params(self.params)
         if self.modulation == "dense":
-            return (self.params,)
-        table = self.policy.modulation_table(self.params, delta0, max_offset)
-        return self.params, jax.block_until_ready(table)
+            return (step_params,)
+        table = self.policy.modulation_table(step_params, delta0, max_offset)
+        return step_params, jax.block_until_ready(table)
+
+    def tick_params(self, step_params: tuple) -> tuple:
+        """The leading arguments of `finishing_tick` for the loop of `step_params`: the same,
+        with the whole params first."""
+        return (self.params, *step_params[1:])
 
     def offset(self, p: int, batch: int, delta0: float = 0.0):
         """The offset argument of a step whose context is p control steps old, for B robots
