@@ -321,17 +321,19 @@ case $part in
             --results "$out/runtime.md"
         ;;
     Y)  # the adaRMS modulations made by the layer kernels' spare programs (spare_products),
-        # against the baseline tree .bench_src/base (its commit in RAVEL_BASE_COMMIT) in two
-        # rounds of turns; three other spare tiles; both profiles with outputs freed; and whether
-        # XLA would overlap the modulation products with the layers itself, on streams or in a
-        # CONCURRENT command buffer (bench_streams; about 200 s)
+        # against the baseline tree .bench_src/base (its commit in RAVEL_BASE_COMMIT; run with
+        # its own scripts, which may predate this tree's flags) in two rounds of turns; three
+        # other spare tiles; both profiles with outputs freed; and whether XLA would overlap the
+        # modulation products with the layers itself, on streams or in a CONCURRENT command
+        # buffer (bench_streams; about 200 s)
         : "${RAVEL_BASE_COMMIT:?set it to the commit of the baseline tree}"
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        base=$(realpath ../.bench_src/base)
         for round in 1 2; do
-            PYTHONPATH=$base:$PWD RAVEL_COMMIT=$RAVEL_BASE_COMMIT step base 120 bench_rolling.py \
-                --layout serving --attention pallas_layers --rows rolling_step,rolling_step_table \
-                --repeats 300 --label "baseline tree, round $round" --results "$out/steps.md"
+            (cd ../.bench_src/base/benchmarks && PYTHONPATH=$PWD/..:$PWD RAVEL_COMMIT=$RAVEL_BASE_COMMIT \
+                step base 120 bench_rolling.py --layout serving --attention pallas_layers \
+                --rows rolling_step,rolling_step_table --repeats 300 --label "baseline tree, round $round" \
+                --results "$out/steps.md"
+            )
             step spare 80 bench_rolling.py --layout serving --attention pallas_layers \
                 --rows rolling_step,rolling_step_table --repeats 300 --label "round $round" --results "$out/steps.md"
         done
@@ -339,8 +341,10 @@ case $part in
             step spare_tiles 80 bench_rolling.py --layout serving --attention pallas_layers --rows rolling_step \
                 --repeats 300 --spare-tiles $tiles --results "$out/tiles.md"
         done
-        PYTHONPATH=$base:$PWD RAVEL_COMMIT=$RAVEL_BASE_COMMIT step profile_base 60 profile_rolling.py \
-            --layout serving --attention pallas_layers --steps 50 --top 14 --drop-outputs --results "$out/profiles.md"
+        (cd ../.bench_src/base/benchmarks && PYTHONPATH=$PWD/..:$PWD RAVEL_COMMIT=$RAVEL_BASE_COMMIT \
+            step profile_base 60 profile_rolling.py --layout serving --attention pallas_layers --steps 50 \
+            --top 14 --drop-outputs --results "$out/profiles.md"
+        )
         step profile 60 profile_rolling.py --layout serving --attention pallas_layers --steps 50 --top 14 \
             --drop-outputs --results "$out/profiles.md"
         step streams 100 bench_streams.py --results "$out/streams.md"
