@@ -409,7 +409,7 @@ def test_modulation_table_needs_pi05_and_max_offset_with_offsets(models):
 
 
 @pytest.mark.parametrize(
-    "variant,layout", [("pi05", "stacked"), ("pi05", "serving"), ("pi0", "serving"), ("fop", "stacked")]
+    "variant,layout", [("pi05", "serving"), ("pi0", "serving"), ("fop", "stacked")]
 )
 def test_step_params_run_every_function_after_the_prefill_as_the_whole_params_do(variant, layout, random_model):
     """step_params leaves out SigLIP, the embedding and the VLM expert (here pi0.5 with

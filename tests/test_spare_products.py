@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 
 from ravel_jax.config import fixture_config
 from ravel_jax.models import spare_products
@@ -103,7 +104,8 @@ def test_operands_that_disagree_are_named():
     assert spare_products.parse_tiles("128x512") == (128, 512)
 
 
-def test_an_expert_of_plain_norms_has_no_ahead_modulations(random_model):
-    model = to_serving_layout(random_model(fixture_config(dtype="float32").replace(pi05=False)))
+def test_an_expert_of_plain_norms_has_no_ahead_modulations():
+    config = fixture_config(dtype="float32").replace(pi05=False)
+    model = nnx.eval_shape(lambda: to_serving_layout(config.create(nnx.Rngs(0))))
     with pytest.raises(ValueError, match="expert 1 has plain RMSNorms: it takes no conditioning"):
         model.PaliGemma.llm.layers.ahead_modulations(1, 10, jnp.zeros((1, 10, 64)), jnp.float32)
