@@ -308,3 +308,29 @@ def test_pallas_layers_need_the_serving_layout_and_heads_of_32(random_model):
     narrow = to_serving_layout(random_model(fixture_config(dtype="float32")))
     with pytest.raises(ValueError, match="needs a head dim of at least 32 .* found 16"):
         cached_outputs(set_attention(narrow, "pallas_layers", interpret=True), True)
+
+
+def test_pallas_layers_with_fop_adapters_carry_the_modulation_rows_across_segments(random_model):
+    """With FOP the layers run in segments cut after each adapter layer; each segment's last
+    layer hands the next layer's pre-attention rows on through the carry, and the released
+    actions track the XLA layers'."""
+    from ravel_jax.config import FopConfig
+    from ravel_jax.models.fop import FopObservation
+
+    fop = FopConfig(widths=(8, 16), depths=(1, 1), image_size=32, layers=(0,), num_heads=4)
+    config = wide_heads_config().replace(offset_conditioning=True, fop=fop)
+    model = to_serving_layout(random_model(config, scale=0.3))
+    fused = set_attention(nnx.merge(*nnx.split(model)), "pallas_layers", interpret=True)
+    rolling = RollingConfig(5, 2)
+    robot_state = jnp.full((1, config.action_dim), 0.1)
+    fop_obs = FopObservation({k: jnp.full((1, 32, 32, 3), 0.25) for k in config.image_keys}, robot_state)
+
+    @nnx.jit
+    def step(model):
+        context = model.prefill(observation(config, batch=1))
+        state = init_rolling_state(jax.random.key(0), 1, rolling, config.action_dim)
+        return rolling_update(model, rolling, state, context, robot_state, jnp.array([0.2]), fop_obs)[0]
+
+    expected, got = step(model), step(fused)
+    assert float(jnp.max(jnp.abs(expected))) > 0.1
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
