@@ -346,6 +346,25 @@ def without_prefill_only(tree: dict, path: tuple[str, ...] = ()) -> dict | None:
     return kept or None
 
 
+class LeftOutParam(jax.ShapeDtypeStruct):
+    """What stands in for a parameter that `RollingPolicy.step_params` leaves out, in the model a
+    cached call traces: its shape and dtype (jax traces a ShapeDtypeStruct as an abstract
+    value, which the unused layers of a scan pass through), and a ValueError naming it where
+    it is read (the model reads its parameters as `variable[...]`)."""
+
+    __slots__ = ("path",)
+
+    def __init__(self, path: str, shape: tuple[int, ...], dtype):
+        super().__init__(shape, dtype)
+        self.path = path
+
+    def __getitem__(self, key):
+        raise ValueError(
+            f"parameter {self.path} is not in step_params, but this call read it "
+            "(ravel_jax.rolling.prefill_only's rule leaves it out): pass the whole params"
+        )
+
+
 def default_prefill_gemms(layout: str) -> str:
     """The serving layout's prefill takes "cublas", measured faster; the stacked layout keeps
     XLA's own choice ("autotuned"), openpi's compilation."""
@@ -379,7 +398,8 @@ class RollingPolicy:
     the action expert's weights and the heads around it, without SigLIP, the embedding and the
     VLM expert. Each argument leaf costs the host about 0.67 us of dispatch a call on an H100
     host (benchmarks/RESULTS.md, part U), and at pi0.5 size that leaves out 27 of the step's 58.
-    The leaves left out enter the traced model as shapes only, so a read of one fails the trace.
+    The leaves left out enter the traced model as `LeftOutParam`s, so a read of one fails the
+    trace with an error that names it.
 
     `delta` is [B] float32 (`temporal_offset`) for a model with offset conditioning and must be
     None for one without. `rolling_step_table` is `rolling_step` reading the adaRMS modulations
@@ -450,7 +470,7 @@ class RollingPolicy:
         # step_params leaves it out (None where it keeps it).
         self._step_treedef = jax.tree.structure(without_prefill_only(self.params))
         self._stand_ins = [
-            jax.ShapeDtypeStruct(leaf.shape, leaf.dtype)
+            LeftOutParam(jax.tree_util.keystr(path), leaf.shape, leaf.dtype)
             if prefill_only(tuple(str(getattr(key, "key", key)) for key in path)) else None
             for path, leaf in jax.tree_util.tree_flatten_with_path(self.params)[0]
         ]
@@ -557,7 +577,7 @@ class RollingPolicy:
     def merge(self, params: dict, step_params: bool = False) -> Pi0:
         """The model (in the policy's layout) over `params`, a tree like `policy.params`; with
         step_params, `step_params(...)`'s tree is taken too, the leaves it lacks entering as
-        their shapes (jax.ShapeDtypeStruct), so that reading one fails."""
+        `LeftOutParam`s, so that reading one fails and names it."""
         leaves, treedef = jax.tree.flatten(params)
         if step_params and treedef == self._step_treedef:
             given = iter(leaves)

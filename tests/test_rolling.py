@@ -462,8 +462,8 @@ def test_step_params_run_every_function_after_the_prefill_as_the_whole_params_do
 
 
 def test_a_cached_call_that_read_a_left_out_leaf_fails_its_trace(models, monkeypatch):
-    """The leaves step_params leaves out enter the model as shapes only: were the rule to leave
-    out a leaf that the step reads, the step would fail, not run on something else."""
+    """The leaves step_params leaves out enter the model as stand-ins: were the rule to leave
+    out a leaf that the step reads, the step would fail naming it, not run on something else."""
     import ravel_jax.rolling as rolling_module
 
     base, _ = models
@@ -472,7 +472,7 @@ def test_a_cached_call_that_read_a_left_out_leaf_fails_its_trace(models, monkeyp
     policy = RollingPolicy(base, RollingConfig(num_slots=10))
     obs = random_observation(base.config, 0)
     context = policy.encode_context(policy.params, obs)
-    with pytest.raises(TypeError, match="ShapeDtypeStruct"):
+    with pytest.raises(ValueError, match=r"parameter \['action_in_proj'\]\['(kernel|bias)'\] is not in step_params"):
         policy.rolling_step(policy.step_params(policy.params), policy.init_state(jax.random.key(0), 1), context, None, obs.state)
     with pytest.raises(ValueError, match=r"or of its step_params \(\d+ arrays\); got 3 arrays"):
         policy.rolling_step({"a": 1, "b": 2, "c": 3}, policy.init_state(jax.random.key(0), 1), context, None, obs.state)
