@@ -571,7 +571,7 @@ class RollingPolicy:
     def step_params(self, params: dict) -> dict:
         """The part of `params` (a tree like `policy.params`) that the functions after the
         prefill read, as a new dict over the same arrays (see the class docstring)."""
-        self._check_structure(params, step_params=False)
+        self._check_structure(jax.tree.structure(params), step_params=False)
         return without_prefill_only(params)
 
     def merge(self, params: dict, step_params: bool = False) -> Pi0:
@@ -583,11 +583,12 @@ class RollingPolicy:
             given = iter(leaves)
             leaves = [next(given) if stand_in is None else stand_in for stand_in in self._stand_ins]
         else:
-            self._check_structure(params, step_params)
+            self._check_structure(treedef, step_params)
         return nnx.merge(self.graphdef, jax.tree.unflatten(self._state_treedef, leaves))
 
-    def _check_structure(self, params: dict, step_params: bool) -> None:
-        treedef = jax.tree.structure(params)
+    def _check_structure(self, treedef, step_params: bool) -> None:
+        """Raises ValueError unless `treedef` is policy.params' structure (the message names
+        step_params' too where `step_params` says it is also taken)."""
         if treedef == self._params_treedef:
             return
         also = f" or of its step_params ({self._step_treedef.num_leaves} arrays)" if step_params else ""
