@@ -428,6 +428,7 @@ class RollingPolicy:
         layout: str = "stacked",
         attention: str = "xla",
         prefill_gemms: str | None = None,
+        prefill_attention: str | None = None,
     ):
         """`layout`: "stacked" runs the model's own arrays as a layer scan (openpi's numerics,
         bit for bit); "serving" fuses the projection weights and unrolls the layers
@@ -439,14 +440,17 @@ class RollingPolicy:
         `ravel_jax.models.serving.set_attention`). The caller's `model` is left as
         it is.
         `prefill_gemms`: how the prefill executable's matrix products are compiled on a GPU,
-        one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout)`."""
+        one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout)`.
+        `prefill_attention`: how the prefill's Gemma attention is computed, "xla" (openpi's
+        numerics) or "cudnn" (GPU only); None takes `attention` where it is one of the two,
+        else "xla" (`ravel_jax.models.serving.set_attention`'s `prefill`)."""
         if layout not in ("serving", "stacked"):
             raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
         prefill_gemms = default_prefill_gemms(layout) if prefill_gemms is None else prefill_gemms
         if prefill_gemms not in PREFILL_GEMMS:
             raise ValueError(f"prefill_gemms must be one of {PREFILL_GEMMS}, got {prefill_gemms!r}")
-        if layout == "serving" or attention != "xla" or prefill_gemms == "cublas":
-            model = set_attention(nnx.merge(*nnx.split(model)), attention)
+        if layout == "serving" or attention != "xla" or prefill_gemms == "cublas" or prefill_attention:
+            model = set_attention(nnx.merge(*nnx.split(model)), attention, prefill=prefill_attention)
             set_bias_apart(model, prefill_gemms == "cublas")
         if layout == "serving":
             model = to_serving_layout(model)
@@ -542,6 +546,7 @@ class RollingPolicy:
             return rolling_update(model, config, state, context, robot_state, p, fop_obs, table)
 
         self.prefill_gemms = prefill_gemms
+        self.prefill_attention = model.PaliGemma.llm.layers.attn.prefill_implementation
         self.encode_context = JitWithOptions(encode_context, PREFILL_COMPILER_OPTIONS[prefill_gemms])
         # keep_unused: the spare is never read, and jit would otherwise drop it, and the aliasing.
         self.encode_context_into = JitWithOptions(

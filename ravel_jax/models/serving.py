@@ -89,9 +89,10 @@ def fuse_siglip_projections(block: nnx.Module) -> nnx.Module:
 
 
 ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn", "pallas", "pallas_layers")
+PREFILL_ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn")
 
 
-def set_attention(model, implementation: str, *, interpret: bool = False) -> Any:
+def set_attention(model, implementation: str, *, prefill: str | None = None, interpret: bool = False) -> Any:
     """Sets how every attention of a Pi0 (Gemma's and SigLIP's) is computed, in place; returns
     the model.
 
@@ -107,12 +108,23 @@ def set_attention(model, implementation: str, *, interpret: bool = False) -> Any
     `ravel_jax.models.decode_gemms`; the serving layout only).
     Pallas's Triton backend needs an NVIDIA GPU unless `interpret` runs its interpreter (any
     backend, slow: for checking on the CPU); jax 0.11 marks that backend deprecated.
+    `prefill`: how Gemma's calls without a cache (the prefill, and training's forward pass)
+    compute attention, one of PREFILL_ATTENTION_IMPLEMENTATIONS; None takes `implementation`
+    where it is one of them, else "xla" (the Pallas kernels are for cached calls). SigLIP
+    follows `implementation`.
     """
     if implementation not in ATTENTION_IMPLEMENTATIONS:
         raise ValueError(
             f"attention must be one of {ATTENTION_IMPLEMENTATIONS}, got {implementation!r}"
         )
+    if prefill is None:
+        prefill = implementation if implementation in PREFILL_ATTENTION_IMPLEMENTATIONS else "xla"
+    if prefill not in PREFILL_ATTENTION_IMPLEMENTATIONS:
+        raise ValueError(
+            f"prefill attention must be one of {PREFILL_ATTENTION_IMPLEMENTATIONS}, got {prefill!r}"
+        )
     model.PaliGemma.llm.layers.attn.implementation = implementation
+    model.PaliGemma.llm.layers.attn.prefill_implementation = prefill
     model.PaliGemma.llm.layers.attn.interpret = interpret
     siglip_attention = model.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0
     siglip_attention.implementation = implementation
