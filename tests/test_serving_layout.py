@@ -97,6 +97,11 @@ def test_attention_choice_is_checked_and_leaves_the_callers_model(model):
     policy = RollingPolicy(model, RollingConfig(model.config.action_horizon, 1), "stacked", prefill_attention="cudnn")
     attn = policy.merge(policy.params).PaliGemma.llm.layers.attn
     assert (attn.implementation, attn.prefill_implementation, policy.prefill_attention) == ("xla", "cudnn", "cudnn")
+    assert policy.vision_attention == "xla"
+    with pytest.raises(ValueError, match="vision_attention 'pallas' reads the serving layout's fused q/k/v"):
+        RollingPolicy(model, RollingConfig(model.config.action_horizon, 1), "stacked", vision_attention="pallas")
+    policy = RollingPolicy(model, RollingConfig(model.config.action_horizon, 1), "serving", vision_attention="pallas")
+    assert policy.vision_attention == "pallas"
 
 
 def test_bias_apart_rounds_the_product_then_adds_the_bias_behind_a_barrier():
