@@ -13,7 +13,9 @@ CUDA graphs: every kernel launched on its own) or
 `skip=xla_gpu_command_buffer_update_mode=SKIP_PROFILED`. With --encoder, one more row per case:
 `ravel_jax.runtime.ContextEncoder` over the policy's own prefill, which encodes into buffers of
 its own and hands out a copy (its working buffers must stay put through every call after the
-first; the benchmark checks). The first variant is the baseline of the ratio column; the variants run in turns, `--rounds` times, in one process, on the same
+first; the benchmark checks). With --stages, one more: the policy's own `encode_context`, two
+executables (SigLIP's, then the LLM's; `ravel_jax.rolling.TwoStagePrefill`), where every variant
+runs the prefill as one. The first variant is the baseline of the ratio column; the variants run in turns, `--rounds` times, in one process, on the same
 parameters and observation (copied to 4 sets of buffers for the new-observation case, before
 the timing); their outputs must agree.
 
@@ -60,6 +62,11 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--encoder", action="store_true", help="also time ravel_jax.runtime.ContextEncoder (the runtime's encoder)"
     )
+    parser.add_argument(
+        "--stages", action="store_true",
+        help="also time the policy's own encode_context: two executables, SigLIP's and then the LLM's "
+        "(rolling.TwoStagePrefill), where every variant is the prefill as one",
+    )
     parser.add_argument("--calls", type=int, default=30, help="timed calls per variant, case and round")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--layout", choices=["serving", "stacked"], default="serving")
@@ -89,7 +96,19 @@ def main(argv=None) -> None:
         sums[label] = checksum(out)
         del out
         print(f"{label}: compiled, output sum {sums[label]:.6e}", flush=True)
+    paths = {}
+    if args.stages:
+        calls["two_stages", False] = lambda: policy.encode_context(policy.params, obs)
+        count = iter(range(1 << 62))
+        calls["two_stages", True] = lambda: policy.encode_context(policy.params, frames[next(count) % len(frames)])
+        for _ in range(3):
+            out = jax.block_until_ready(calls["two_stages", False]())
+        sums["two_stages"] = checksum(out)
+        del out
+        variants.append(("two_stages", {}))
+        paths["two_stages"] = "RollingPolicy.encode_context: SigLIP, then the LLM"
     if args.encoder:
+        paths["encoder"] = "ContextEncoder"
         encoder = ContextEncoder(policy, policy.params)
         calls["encoder", False] = lambda: encoder(obs)
         count = iter(range(1 << 62))
@@ -123,7 +142,7 @@ def main(argv=None) -> None:
             wall, dispatch = walls[label, case], dispatches[label, case]
             median = statistics.median(wall)
             rows.append([
-                label, "ContextEncoder" if label == "encoder" else "; ".join(f"{k}={v}" for k, v in options.items()),
+                label, paths.get(label) or "; ".join(f"{k}={v}" for k, v in options.items()),
                 case,
                 f"{median:.3f}", f"{np.percentile(wall, 95):.3f}", f"{statistics.median(dispatch):.3f}",
                 f"{median / base:.3f}", f"{sums[label]:.6e}",

@@ -326,6 +326,35 @@ class JitWithOptions:
         return self.called._cache_size()
 
 
+class TwoStagePrefill:
+    """The prefill, called from Python, as two executables dispatched back to back: SigLIP's
+    image tokens (`images`), then the LLM over them (`layers`). Traced inside another
+    transformation, and lowered for analysis (`lower`), it is one program (`whole`, a
+    JitWithOptions of the same function); all three compute the same values.
+
+    On a GPU each executable runs as CUDA graphs, and the host's launch of a large graph holds
+    back its first kernel: at pi0.5 size the first of the one-executable prefill's 708 kernels
+    started 1.33 ms after the call (H200). With SigLIP's 444 in a graph of their own it started
+    after 0.92 ms, and the LLM's graph was launched while SigLIP ran: encode_context 0.967x
+    (benchmarks/RESULTS.md, "The prefill in two executables").
+    """
+
+    def __init__(self, whole: JitWithOptions, images, layers):
+        self.whole, self.images, self.layers = whole, images, layers
+
+    def __call__(self, params, obs, *rest):
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((params, obs, rest))):
+            return self.whole(params, obs, *rest)
+        return self.layers(params, obs, self.images(params, obs), *rest)
+
+    def lower(self, *args):
+        return self.whole.lower(*args)
+
+    def _cache_size(self) -> int:
+        """The most executables either stage holds (1 once every call has the same shapes)."""
+        return max(self.images._cache_size(), self.layers._cache_size())
+
+
 def prefill_only(path: tuple[str, ...]) -> bool:
     """Whether the parameter at `path` (keys of `policy.params`) is read by the prefill alone:
     SigLIP, the token embedding, and the VLM expert's layers and final norm (the LLM's leaves
@@ -408,6 +437,8 @@ class RollingPolicy:
     None for a model without offset conditioning. The two chunks are plain methods over two
     jitted functions each, so the prefill is compiled once, with its own options.
 
+    From Python, encode_context and encode_context_into run as two executables, SigLIP's and
+    the LLM's (`TwoStagePrefill`: the host's launch of the second graph overlaps SigLIP's work).
     On a GPU each function runs as CUDA graphs, which XLA records again whenever a buffer they
     use has moved since the last call. A caller that keeps each context while the next one is
     encoded (the runtime's context worker) makes every prefill's outputs land elsewhere: the
@@ -499,6 +530,16 @@ class RollingPolicy:
             del spare  # donated: the context is written into its buffers
             return merge(params).prefill(obs)
 
+        def encode_images(params, obs) -> list:
+            return merge(params).embed_images([obs.images[key] for key in model_config.image_keys])
+
+        def encode_layers(params, obs, image_tokens) -> PrefixContext:
+            return merge(params).prefill(obs, image_tokens)
+
+        def encode_layers_into(params, obs, image_tokens, spare) -> PrefixContext:
+            del spare
+            return merge(params).prefill(obs, image_tokens)
+
         def copy_context(context: PrefixContext) -> PrefixContext:
             return jax.tree.map(jnp.copy, context)
 
@@ -556,10 +597,17 @@ class RollingPolicy:
         self.prefill_gemms = prefill_gemms
         self.prefill_attention = model.PaliGemma.llm.layers.attn.prefill_implementation
         self.vision_attention = model.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0.implementation
-        self.encode_context = JitWithOptions(encode_context, PREFILL_COMPILER_OPTIONS[prefill_gemms])
+        options = PREFILL_COMPILER_OPTIONS[prefill_gemms]
+        prefill_jit = functools.partial(jax.jit, compiler_options=options) if options else jax.jit
+        images = prefill_jit(encode_images)
+        self.encode_context = TwoStagePrefill(
+            JitWithOptions(encode_context, options), images, prefill_jit(encode_layers)
+        )
         # keep_unused: the spare is never read, and jit would otherwise drop it, and the aliasing.
-        self.encode_context_into = JitWithOptions(
-            encode_context_into, PREFILL_COMPILER_OPTIONS[prefill_gemms], donate_argnums=2, keep_unused=True
+        self.encode_context_into = TwoStagePrefill(
+            JitWithOptions(encode_context_into, options, donate_argnums=2, keep_unused=True),
+            images,
+            prefill_jit(encode_layers_into, donate_argnums=3, keep_unused=True),
         )
         self.copy_context = jax.jit(copy_context)
         self.rolling_step = jax.jit(rolling_step, donate_argnums=1)

@@ -206,6 +206,24 @@ def test_rolling_step_traces_once_over_100_steps(models):
     np.testing.assert_array_equal(np.asarray(state.updates[0]), [4, 3, 2, 1, 0])
 
 
+def test_encode_context_is_two_executables_with_the_one_program_prefills_values(models):
+    """From Python the prefill runs SigLIP's executable, then the LLM's over its image tokens:
+    the context is the one-program prefill's bit for bit, each stage compiles once, and the
+    LLM stage refuses image tokens that do not match the cameras."""
+    _, model = models
+    policy = RollingPolicy(model, RollingConfig(num_slots=5, actions_per_slot=2))
+    prefill = policy.encode_context
+    for seed in range(2):
+        obs = random_observation(model.config, seed)
+        for got, expected in zip(jax.tree.leaves(prefill(policy.params, obs)), jax.tree.leaves(prefill.whole(policy.params, obs)), strict=True):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(expected))
+    assert prefill.images._cache_size() == 1 and prefill.layers._cache_size() == 1
+    tokens = prefill.images(policy.params, obs)
+    assert len(tokens) == len(model.config.image_keys)
+    with pytest.raises(ValueError, match=r"image_tokens: expected one array per camera \('base_0_rgb'.*found 2"):
+        prefill.layers(policy.params, obs, tokens[:2])
+
+
 def test_synchronous_chunk_is_k_rolling_steps_with_offsets_0_to_k_minus_1(random_model):
     """The chunk's updates (modulations from a table built in the call) are the dense rolling
     steps at delta = p / K + delta0, p = 0..K-1 (every parameter random, the offset encoder too,

@@ -106,11 +106,18 @@ class Pi0(nnx.Module):
         tokens = self.PaliGemma.img(jnp.concatenate(list(images), axis=0))
         return list(jnp.split(tokens, len(images), axis=0))
 
-    def embed_prefix(self, obs) -> tuple[Array, Array, Array]:
+    def embed_prefix(self, obs, image_tokens: Sequence[Array] | None = None) -> tuple[Array, Array, Array]:
         """Image tokens of every camera, then text. Returns tokens [B, P, D], input mask [B, P],
-        ar mask [P] (all False: the prefix attends bidirectionally)."""
+        ar mask [P] (all False: the prefix attends bidirectionally). `image_tokens`: obs's
+        cameras' `embed_images` tokens where they were computed apart (a prefill in two
+        executables), else None."""
         keys = self.config.image_keys
-        tokens = self.embed_images([obs.images[k] for k in keys])
+        if image_tokens is None:
+            tokens = self.embed_images([obs.images[k] for k in keys])
+        elif len(image_tokens) != len(keys):
+            raise ValueError(f"image_tokens: expected one array per camera {keys}, found {len(image_tokens)}")
+        else:
+            tokens = list(image_tokens)
         masks = [
             jnp.repeat(obs.image_masks[k][:, None], t.shape[1], axis=1) for k, t in zip(keys, tokens)
         ]
@@ -120,16 +127,17 @@ class Pi0(nnx.Module):
         ar_mask = jnp.zeros((input_mask.shape[1],), jnp.bool_)
         return jnp.concatenate(tokens, axis=1), input_mask, ar_mask
 
-    def encode_prefix(self, obs) -> tuple[PrefixContext, Array]:
-        """The prefill: returns the PrefixContext and the VLM's final-normed outputs [B, P, D]."""
-        tokens, input_mask, ar_mask = self.embed_prefix(obs)
+    def encode_prefix(self, obs, image_tokens: Sequence[Array] | None = None) -> tuple[PrefixContext, Array]:
+        """The prefill: returns the PrefixContext and the VLM's final-normed outputs [B, P, D]
+        (`image_tokens` as `embed_prefix`'s)."""
+        tokens, input_mask, ar_mask = self.embed_prefix(obs, image_tokens)
         mask = make_attn_mask(input_mask, ar_mask)
         positions = jnp.cumsum(input_mask.astype(jnp.int32), axis=1) - 1
         (prefix_out, _), kv = self.PaliGemma.llm([tokens, None], positions, mask)
         return PrefixContext(kv_cache=kv, prefix_mask=input_mask), prefix_out
 
-    def prefill(self, obs) -> PrefixContext:
-        return self.encode_prefix(obs)[0]
+    def prefill(self, obs, image_tokens: Sequence[Array] | None = None) -> PrefixContext:
+        return self.encode_prefix(obs, image_tokens)[0]
 
     # -- suffix ------------------------------------------------------------------------------
 
