@@ -45,9 +45,7 @@ from report import markdown_table, provenance, publish
 from ravel_jax.config import Pi0Config
 from ravel_jax.models import grid_dependency, spare_products
 from ravel_jax.models.decode_gemms import LAYER_TILINGS, parse_layer_tilings
-from ravel_jax.models.serving import (
-    ATTENTION_IMPLEMENTATIONS, PREFILL_ATTENTION_IMPLEMENTATIONS, VISION_ATTENTION_IMPLEMENTATIONS,
-)
+from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.observation import Observation
 from ravel_jax.rolling import PREFILL_COMPILER_OPTIONS, PREFILL_GEMMS, RollingConfig, RollingPolicy, temporal_offset
 
@@ -222,10 +220,6 @@ def main(argv=None) -> None:
     add_kernel_arguments(parser)
     parser.add_argument("--prefill-gemms", choices=PREFILL_GEMMS,
                         help="how encode_context's GEMMs compile (default: the layout's)")
-    parser.add_argument("--prefill-attention", choices=PREFILL_ATTENTION_IMPLEMENTATIONS,
-                        help="how encode_context's Gemma attention is computed (default: RollingPolicy's)")
-    parser.add_argument("--vision-attention", choices=VISION_ATTENTION_IMPLEMENTATIONS,
-                        help="how SigLIP's attention is computed (default: RollingPolicy's)")
     parser.add_argument("--results", help="Markdown file to append the table to")
     parser.add_argument("--json", help="file to write {row: {median, p95, max}} (ms) to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
@@ -237,10 +231,7 @@ def main(argv=None) -> None:
     model_config = benchmark_model_config(rolling_config.horizon, args.text_tokens, args.small)
     graphdef, params = random_params(model_config, seed=0)
     model = nnx.merge(graphdef, params)
-    policy = RollingPolicy(
-        model, rolling_config, args.layout, args.attention, args.prefill_gemms, args.prefill_attention,
-        args.vision_attention,
-    )
+    policy = RollingPolicy(model, rolling_config, args.layout, args.attention, args.prefill_gemms)
     params, merge = policy.params, policy.merge
     obs = random_observation(model_config, 1)
     noise = jax.random.normal(
@@ -368,7 +359,7 @@ def main(argv=None) -> None:
             roof = max(gflop * 1e9 / PEAK_FLOPS, mb * 1e6 / PEAK_BYTES) * 1e3
             roofline = [f"{gflop:.1f}", f"{mb:.0f}", f"{roof:.3f}"]
         table_rows.append([name, f"{median:.3f}", f"{p95:.3f}", f"{worst:.3f}", ratio, *roofline])
-    parts = [f"{policy.prefill_gemms} prefill GEMMs", f"{policy.prefill_attention} prefill attention", f"{policy.vision_attention} SigLIP attention", kernels_label, args.label]
+    parts = [f"{policy.prefill_gemms} prefill GEMMs", kernels_label, args.label]
     publish(
         f"Rolling inference latency, {size_label(args.small)} "
         f"{setup_label(args.layout, args.attention, ', '.join(filter(None, parts)))}",

@@ -459,8 +459,6 @@ class RollingPolicy:
         layout: str = "stacked",
         attention: str = "xla",
         prefill_gemms: str | None = None,
-        prefill_attention: str | None = None,
-        vision_attention: str | None = None,
     ):
         """`layout`: "stacked" runs the model's own arrays as a layer scan (openpi's numerics,
         bit for bit); "serving" fuses the projection weights and unrolls the layers
@@ -472,30 +470,20 @@ class RollingPolicy:
         `ravel_jax.models.serving.set_attention`). The caller's `model` is left as
         it is.
         `prefill_gemms`: how the prefill executable's matrix products are compiled on a GPU,
-        one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout)`.
-        `prefill_attention`: how the prefill's Gemma attention is computed, "xla" (openpi's
-        numerics) or "cudnn" (GPU only); None takes `attention` where it is one of the two,
-        else "xla" (`ravel_jax.models.serving.set_attention`'s `prefill`).
-        `vision_attention`: how SigLIP's attention is computed, "xla", "cudnn" or "pallas" (one
-        kernel over the fused q/k/v product; the serving layout only); None takes `attention`
-        where it is "xla" or "cudnn", else "xla" (`set_attention`'s `vision`)."""
+        one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout)`."""
         if layout not in ("serving", "stacked"):
             raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
         prefill_gemms = default_prefill_gemms(layout) if prefill_gemms is None else prefill_gemms
         if prefill_gemms not in PREFILL_GEMMS:
             raise ValueError(f"prefill_gemms must be one of {PREFILL_GEMMS}, got {prefill_gemms!r}")
-        if layout == "serving" or attention != "xla" or prefill_gemms == "cublas" or prefill_attention or vision_attention:
-            model = set_attention(
-                nnx.merge(*nnx.split(model)), attention, prefill=prefill_attention, vision=vision_attention
-            )
+        if layout == "serving" or attention != "xla" or prefill_gemms == "cublas":
+            model = set_attention(nnx.merge(*nnx.split(model)), attention)
             set_bias_apart(model, prefill_gemms == "cublas")
         if layout == "serving":
             model = to_serving_layout(model)
         # The model's own layout, not `layout`: a model the caller already converted runs "stacked".
         if attention == "pallas_layers" and not model.PaliGemma.llm.unroll:
             raise ValueError("attention 'pallas_layers' reads the serving layout's fused weights: pass layout='serving'")
-        if vision_attention == "pallas" and not model.PaliGemma.img.Transformer.unroll:
-            raise ValueError("vision_attention 'pallas' reads the serving layout's fused q/k/v: pass layout='serving'")
         model_config = model.config
         if config.horizon != model_config.action_horizon:
             raise ValueError(
@@ -595,8 +583,6 @@ class RollingPolicy:
             return rolling_update(model, config, state, context, robot_state, p, fop_obs, table)
 
         self.prefill_gemms = prefill_gemms
-        self.prefill_attention = model.PaliGemma.llm.layers.attn.prefill_implementation
-        self.vision_attention = model.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0.implementation
         options = PREFILL_COMPILER_OPTIONS[prefill_gemms]
         prefill_jit = functools.partial(jax.jit, compiler_options=options) if options else jax.jit
         images = prefill_jit(encode_images)

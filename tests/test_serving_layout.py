@@ -80,8 +80,6 @@ def test_serving_layout_holds_the_same_weights_rearranged(model):
 def test_attention_choice_is_checked_and_leaves_the_callers_model(model):
     with pytest.raises(ValueError, match="attention must be one of .*'flash'"):
         set_attention(nnx.merge(*nnx.split(model)), "flash")
-    with pytest.raises(ValueError, match=r"prefill attention must be one of \('xla', 'cudnn'\), got 'pallas'"):
-        set_attention(nnx.merge(*nnx.split(model)), "pallas", prefill="pallas")
     policy = RollingPolicy(model, RollingConfig(model.config.action_horizon, 1), "stacked", "cudnn")
     served = policy.merge(policy.params)
     assert served.PaliGemma.llm.layers.attn.implementation == "cudnn"
@@ -93,15 +91,6 @@ def test_attention_choice_is_checked_and_leaves_the_callers_model(model):
     converted = to_serving_layout(nnx.merge(*nnx.split(model)))
     policy = RollingPolicy(converted, RollingConfig(model.config.action_horizon, 1), "stacked", "pallas_layers")
     assert policy.merge(policy.params).PaliGemma.llm.layers.attn.implementation == "pallas_layers"
-    assert policy.prefill_attention == "xla"
-    policy = RollingPolicy(model, RollingConfig(model.config.action_horizon, 1), "stacked", prefill_attention="cudnn")
-    attn = policy.merge(policy.params).PaliGemma.llm.layers.attn
-    assert (attn.implementation, attn.prefill_implementation, policy.prefill_attention) == ("xla", "cudnn", "cudnn")
-    assert policy.vision_attention == "xla"
-    with pytest.raises(ValueError, match="vision_attention 'pallas' reads the serving layout's fused q/k/v"):
-        RollingPolicy(model, RollingConfig(model.config.action_horizon, 1), "stacked", vision_attention="pallas")
-    policy = RollingPolicy(model, RollingConfig(model.config.action_horizon, 1), "serving", vision_attention="pallas")
-    assert policy.vision_attention == "pallas"
 
 
 def test_bias_apart_rounds_the_product_then_adds_the_bias_behind_a_barrier():
@@ -132,18 +121,16 @@ def test_policy_adds_siglip_biases_apart_for_the_cublas_prefill_only(model):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-4)
 
 
-@pytest.mark.parametrize("implementation, prefill", [("cudnn", None), ("xla", "cudnn")])
-def test_cudnn_call_computes_openpis_attention(model, monkeypatch, implementation, prefill):
+def test_cudnn_call_computes_openpis_attention(model, monkeypatch):
     """The "cudnn" path's call (mask as [B, 1, T, S], grouped KV heads, pre-scaled q) checked
     on the CPU through jax's own XLA implementation of the same function, made to return NaN
     for queries with nothing to attend to (a kernel convention the path must survive): the
-    prompt's padding tokens are such queries, and the valid outputs match openpi's numerics.
-    With `prefill="cudnn"` alone, only the Gemma prefill's attention takes the path."""
+    prompt's padding tokens are such queries, and the valid outputs match openpi's numerics."""
     calls = []
     reference = jax.nn.dot_product_attention
 
     def emulated(query, key, value, *, mask=None, scale=None, implementation=None, **kwargs):
-        calls.append((implementation, query.shape))
+        calls.append(implementation)
         out = reference(query, key, value, mask=mask, scale=scale, implementation="xla", **kwargs)
         if mask is None:
             return out
@@ -155,15 +142,9 @@ def test_cudnn_call_computes_openpis_attention(model, monkeypatch, implementatio
     obs = Observation(obs.images, obs.image_masks, obs.state, obs.tokenized_prompt, jnp.broadcast_to(valid, obs.tokenized_prompt.shape))
     expected = outputs(model, obs)
     monkeypatch.setattr(jax.nn, "dot_product_attention", emulated)
-    fused = outputs(set_attention(nnx.merge(*nnx.split(model)), implementation, prefill=prefill), obs)
+    fused = outputs(set_attention(nnx.merge(*nnx.split(model)), "cudnn"), obs)
+    assert set(calls) == {"cudnn"} and len(calls) >= 2  # the Gemma and the SigLIP attention
     image_tokens = len(model.config.image_keys) * model.config.vision.num_patches
-    prefix_tokens = image_tokens + obs.tokenized_prompt.shape[1]
-    assert {kind for kind, _ in calls} == {"cudnn"}
-    query_tokens = {shape[1] for _, shape in calls}
-    if prefill is None:  # the Gemma prefill, the cached expert's and SigLIP's attention
-        assert len(query_tokens) == 3 and prefix_tokens in query_tokens
-    else:
-        assert query_tokens == {prefix_tokens}
     prefix_valid = np.concatenate([np.ones((2, image_tokens), bool), np.asarray(obs.tokenized_prompt_mask)], axis=1)
     prefix_out, k, velocity = fused
     assert np.isfinite(prefix_out).all() and np.isfinite(k).all() and np.isfinite(velocity).all()

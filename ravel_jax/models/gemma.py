@@ -250,8 +250,6 @@ class Attention(nnx.Module):
         # whole layers as Pallas kernels (`Layers.cached_layer`) (all GPU only;
         # `ravel_jax.models.serving.set_attention`). `interpret` runs Pallas's interpreter.
         self.implementation = "xla"
-        # How a call without a cache (the prefill) computes attention: "xla" or "cudnn".
-        self.prefill_implementation = "xla"
         self.interpret = False
 
     def _project(self, i: int, x: Array) -> tuple[Array, Array, Array]:
@@ -302,8 +300,7 @@ class Attention(nnx.Module):
         v = jnp.concatenate(vs, axis=1)
         new_kv = KVCache.stack(k, v)
         b, t, n, h = q.shape
-        implementation = self.prefill_implementation if cache is None else self.implementation
-        if implementation in ("pallas", "pallas_layers"):
+        if cache is not None and self.implementation in ("pallas", "pallas_layers"):
             # The kernels read the layer in the cache stack (the prefill keeps XLA's einsums).
             encoded = decode_attention(
                 q, cache.stack, cache.layer, k, v, mask, interpret=self.interpret
@@ -311,7 +308,7 @@ class Attention(nnx.Module):
             return self._outputs(xs, encoded), new_kv
         if cache is not None:
             cache = cache.at_layer()
-        if cache is not None and implementation == "cudnn":
+        if cache is not None and self.implementation == "cudnn":
             # One fusion joins both halves, and cuDNN reads them where it wrote them.
             joined = KVCache(jnp.concatenate([cache.kv.astype(k.dtype), new_kv.kv], axis=-3))
             k, v = joined.k, joined.v
@@ -323,7 +320,7 @@ class Attention(nnx.Module):
 
         if mask.shape != (b, t, k.shape[1]):
             raise ValueError(f"attention mask: expected {(b, t, k.shape[1])}, found {mask.shape}")
-        if implementation == "cudnn":
+        if self.implementation == "cudnn":
             # encoded: [B, T, N, H]; q is already scaled. A query with no key to attend to (a
             # padding token of the prefix) is left to the kernel's convention, which may be NaN;
             # zeroing it keeps its K/V in the next layer finite, where every valid query masks

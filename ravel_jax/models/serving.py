@@ -89,13 +89,9 @@ def fuse_siglip_projections(block: nnx.Module) -> nnx.Module:
 
 
 ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn", "pallas", "pallas_layers")
-PREFILL_ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn")
-VISION_ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn", "pallas")
 
 
-def set_attention(
-    model, implementation: str, *, prefill: str | None = None, vision: str | None = None, interpret: bool = False
-) -> Any:
+def set_attention(model, implementation: str, *, interpret: bool = False) -> Any:
     """Sets how every attention of a Pi0 (Gemma's and SigLIP's) is computed, in place; returns
     the model.
 
@@ -105,39 +101,21 @@ def set_attention(
     the kernel, masks as an additive bias), which needs an NVIDIA GPU and rounds differently;
     "pallas" runs Gemma's cached calls (the action expert's rolling and Euler steps) through
     `ravel_jax.models.decode_attention`, two Triton kernels per layer (one split over the keys,
-    one joining the splits) that read the prefix cache in place, and Gemma's other calls as "xla";
+    one joining the splits) that read the prefix cache in place, and everything else as "xla";
     "pallas_layers" runs those cached calls' whole layers as six Pallas kernels each (the same
     attention, and the matrix products with their norms and gated residuals fused in,
     `ravel_jax.models.decode_gemms`; the serving layout only).
     Pallas's Triton backend needs an NVIDIA GPU unless `interpret` runs its interpreter (any
     backend, slow: for checking on the CPU); jax 0.11 marks that backend deprecated.
-    `prefill`: how Gemma's calls without a cache (the prefill, and training's forward pass)
-    compute attention, one of PREFILL_ATTENTION_IMPLEMENTATIONS; None takes `implementation`
-    where it is one of them, else "xla" (the Pallas kernels are for cached calls).
-    `vision`: how SigLIP's attention is computed, one of VISION_ATTENTION_IMPLEMENTATIONS
-    ("pallas": one kernel over the serving layout's fused q/k/v product,
-    `ravel_jax.models.patch_attention`); None takes `implementation` where it is "xla" or
-    "cudnn", else "xla".
     """
     if implementation not in ATTENTION_IMPLEMENTATIONS:
         raise ValueError(
             f"attention must be one of {ATTENTION_IMPLEMENTATIONS}, got {implementation!r}"
         )
-    default = implementation if implementation in PREFILL_ATTENTION_IMPLEMENTATIONS else "xla"
-    prefill = default if prefill is None else prefill
-    vision = default if vision is None else vision
-    if prefill not in PREFILL_ATTENTION_IMPLEMENTATIONS:
-        raise ValueError(
-            f"prefill attention must be one of {PREFILL_ATTENTION_IMPLEMENTATIONS}, got {prefill!r}"
-        )
-    if vision not in VISION_ATTENTION_IMPLEMENTATIONS:
-        raise ValueError(f"vision attention must be one of {VISION_ATTENTION_IMPLEMENTATIONS}, got {vision!r}")
     model.PaliGemma.llm.layers.attn.implementation = implementation
-    model.PaliGemma.llm.layers.attn.prefill_implementation = prefill
     model.PaliGemma.llm.layers.attn.interpret = interpret
     siglip_attention = model.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0
-    siglip_attention.implementation = vision
-    siglip_attention.interpret = interpret
+    siglip_attention.implementation = implementation
     return model
 
 

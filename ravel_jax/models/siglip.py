@@ -18,7 +18,6 @@ from flax import nnx
 
 from ravel_jax.config import SiglipConfig
 from ravel_jax.models.linear import Dense, compute_dtype, dense, lecun_normal, zeros
-from ravel_jax.models.patch_attention import patch_attention
 from ravel_jax.models.scan import scan_layers
 
 Array = jax.Array
@@ -82,13 +81,10 @@ class MultiHeadDotProductAttention(nnx.Module):
         self.out = HeadsOut(*args, rngs=rngs, stack=stack, dtype=dtype)
         self.head_dim = config.head_dim
         self.dtype = dtype
-        # "xla": openpi's einsum-and-softmax numerics; "cudnn": cuDNN's fused attention kernel;
-        # "pallas": one Pallas kernel over the serving layout's fused q/k/v product
-        # (`ravel_jax.models.patch_attention`) (both GPU only;
-        # `ravel_jax.models.serving.set_attention`'s `vision`). `interpret` runs Pallas's
-        # interpreter.
+        # "xla": openpi's einsum-and-softmax numerics; "cudnn": cuDNN's fused attention kernel
+        # (GPU only; `ravel_jax.models.serving.set_attention`); "pallas" and "pallas_layers"
+        # compute as "xla" here (their kernels are for Gemma's cached calls).
         self.implementation = "xla"
-        self.interpret = False
         # The serving layout's fused projections add their biases apart (`linear.dense`).
         self.bias_apart = False
 
@@ -106,19 +102,6 @@ class MultiHeadDotProductAttention(nnx.Module):
         return self.query(x), self.key(x), self.value(x)
 
     def __call__(self, x: Array) -> Array:
-        if self.implementation == "pallas":
-            if not hasattr(self, "qkv"):
-                raise ValueError(
-                    "SigLIP attention 'pallas' reads the serving layout's fused q/k/v product: "
-                    "put the model in the serving layout (ravel_jax.models.serving.to_serving_layout)"
-                )
-            # encoded: [B, P, N H]; the kernel adds the q/k/v bias and reads the product in place.
-            w = self.qkv.w[...]
-            dtype = compute_dtype(self.dtype, x, w)
-            product = jnp.dot(x.astype(dtype), w.astype(dtype))
-            heads = w.shape[-1] // (3 * self.head_dim)
-            encoded = patch_attention(product, self.qkv.b[...], heads, interpret=self.interpret)
-            return dense(encoded, self.out_proj.w[...], self.out_proj.b[...], self.dtype, bias_apart=self.bias_apart)
         # q, k, v: [B, P, N, H]
         q, k, v = self._project(x)
         q = q / jnp.sqrt(self.head_dim).astype(q.dtype)
