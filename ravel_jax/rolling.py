@@ -332,10 +332,13 @@ class TwoStagePrefill:
     transformation, and lowered for analysis (`lower`), it is one program (`whole`, a
     JitWithOptions of the same function); all three compute the same values.
 
-    On a GPU each executable runs as CUDA graphs, and the host's launch of a large graph holds
-    back its first kernel: at pi0.5 size the first of the one-executable prefill's 708 kernels
-    started 1.33 ms after the call (H200). With SigLIP's 444 in a graph of their own it started
-    after 0.92 ms, and the LLM's graph was launched while SigLIP ran: encode_context 0.967x
+    On a GPU each executable runs as CUDA graphs. The host's launch of a large graph holds back
+    its first kernel: at pi0.5 size the first of the one-program prefill's 708 kernels started
+    1.33 ms after the call (H200), with SigLIP's 444 in a graph of their own 0.92 ms after it,
+    the LLM's graph launched while SigLIP ran. And a graph whose buffers moved is recorded again
+    on the host before it runs; the LLM's is recorded while SigLIP runs. With each call's context
+    held through the next (as a caller that keeps its last context), the prefill took 9.91 ms
+    against 12.80 as one program (0.77x); with contexts freed, 0.97x and 1.01x in two leases
     (benchmarks/RESULTS.md, "The prefill in two executables").
     """
 
@@ -438,12 +441,14 @@ class RollingPolicy:
     jitted functions each, so the prefill is compiled once, with its own options.
 
     From Python, encode_context and encode_context_into run as two executables, SigLIP's and
-    the LLM's (`TwoStagePrefill`: the host's launch of the second graph overlaps SigLIP's work).
+    the LLM's (`TwoStagePrefill`): the host's launch of the LLM's graph, and its recording
+    where its buffers moved, overlap SigLIP's work on the GPU.
     On a GPU each function runs as CUDA graphs, which XLA records again whenever a buffer they
     use has moved since the last call. A caller that keeps each context while the next one is
     encoded (the runtime's context worker) makes every prefill's outputs land elsewhere: the
-    re-recording cost 2.6-4.7 ms a prefill on H100 hosts (benchmarks/RESULTS.md, "The prefill's
-    CUDA graphs"). `encode_context_into` writes the context into the buffers of a donated
+    re-recording cost 2.6-4.7 ms a prefill on H100 hosts as one program (benchmarks/RESULTS.md,
+    "The prefill's CUDA graphs"); in two executables it is hidden behind SigLIP's work (H200:
+    9.91 ms held against 9.95 freed). `encode_context_into` writes the context into the buffers of a donated
     spare instead, so that a caller that always passes back the same spare keeps the prefill's
     buffers where they were, and `copy_context` gives it a context of its own to keep
     (`ravel_jax.runtime.encoder.ContextEncoder` does both). Free the last step's actions (copy

@@ -148,21 +148,23 @@ def test_bench_rolling_measures_every_row_the_plan_asks_for(tmp_path):
     assert all(float(row["median ms"]) > 0 for row in table)
 
 
-def test_bench_prefill_graphs_times_each_variant_and_the_encoder_in_three_cases(tmp_path):
+def test_bench_prefill_graphs_times_each_variant_the_two_stages_and_the_encoder_in_three_cases(tmp_path):
     results = tmp_path / "RESULTS.md"
     run_script(
         "bench_prefill_graphs.py", "--small", "--layout", "stacked", "--attention", "xla", "--calls", "2",
         "--rounds", "1", "--variant", "graphs=", "--variant", "no_graphs=xla_gpu_enable_command_buffer=",
-        "--encoder", "--results", str(results),
+        "--stages", "--encoder", "--results", str(results),
     )
     (table,) = tables(results.read_text())
     assert [(row["variant"], row["outputs"]) for row in table] == [
         (variant, case) for case in ("freed", "held", "held, new observation")
-        for variant in ("graphs", "no_graphs", "encoder")
+        for variant in ("graphs", "no_graphs", "two_stages", "encoder")
     ]
     assert {row["output sum"] for row in table} == {table[0]["output sum"]}  # the same contexts
     assert all(row["ratio to graphs"] == "1.000" for row in table if row["variant"] == "graphs")
-    assert {row["XLA options added (or path)"] for row in table if row["variant"] == "encoder"} == {"ContextEncoder"}
+    paths = {row["variant"]: row["XLA options added (or path)"] for row in table}
+    assert paths["encoder"] == "ContextEncoder"
+    assert paths["two_stages"] == "RollingPolicy.encode_context: SigLIP, then the LLM"
 
 
 def test_bench_runtime_runs_both_designs(tmp_path):
