@@ -448,9 +448,10 @@ class RollingPolicy:
     encoded (the runtime's context worker) makes every prefill's outputs land elsewhere: the
     re-recording cost 2.6-4.7 ms a prefill on H100 hosts as one program (benchmarks/RESULTS.md,
     "The prefill's CUDA graphs"); in two executables it is hidden behind SigLIP's work (H200:
-    9.91 ms held against 9.95 freed). `encode_context_into` writes the context into the buffers of a donated
-    spare instead, so that a caller that always passes back the same spare keeps the prefill's
-    buffers where they were, and `copy_context` gives it a context of its own to keep
+    9.91 ms held against 9.95 freed). `encode_context_into` writes the context into the
+    buffers of a donated spare instead, so that a caller that always passes back the same spare
+    keeps the prefill's buffers where they were, and `copy_context` gives it a context of its
+    own to keep
     (`ravel_jax.runtime.encoder.ContextEncoder` does both). Free the last step's actions (copy
     them to the host, drop the array) before the next step, as `ravel_jax.runtime.action_loop`
     does: a held array makes the next call's actions land elsewhere, and the re-recording cost
