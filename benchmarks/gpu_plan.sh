@@ -26,8 +26,9 @@
 # dispatch of the step against calls with its argument leaves and with as many kernels, then the
 # step's tails as started, with Python's garbage collector stopped, and pinned (about 100 s).
 # Part X: the prefill with its outputs freed, kept, and kept with new observations, plain,
-# without CUDA graphs and through ContextEncoder, then the runtime's threads design against the
-# interleaved one (about 270 s; part B is the full runtime table). Part Y: the adaRMS modulations
+# without CUDA graphs, as RollingPolicy's two executables and through ContextEncoder, then the
+# runtime's threads design against the interleaved one (about 270 s; part B is the full runtime
+# table). Part Y: the adaRMS modulations
 # made on the layer kernels' spare programs against a baseline tree, spare tile variants, both
 # profiles, and XLA's own overlap of independent products (bench_streams; about 200 s).
 # Parts B and C are issue 7's runtime tables.
@@ -313,10 +314,11 @@ case $part in
             --repeats 200 --prefill-repeats 20 --results "$out/goal.md"
         ;;
     X)  # a kept context made XLA re-record the prefill's CUDA graphs every call (3925737's
-        # profile); ContextEncoder encodes into buffers of its own and hands out a copy
+        # profile); ContextEncoder encodes into buffers of its own and hands out a copy, and
+        # since c9774d6 encode_context runs as two executables (--stages; H200 only so far)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step prefill_graphs 200 bench_prefill_graphs.py --calls 40 --rounds 2 --variant graphs= \
-            --variant no_graphs=xla_gpu_enable_command_buffer= --encoder --results "$out/prefill_graphs.md"
+            --variant no_graphs=xla_gpu_enable_command_buffer= --stages --encoder --results "$out/prefill_graphs.md"
         step runtime 170 bench_runtime.py --ticks 2000 --warmup 200 --pieces 2 --threads-pieces 1 \
             --results "$out/runtime.md"
         ;;
