@@ -12,6 +12,7 @@ import pytest
 from flax import nnx
 
 from ravel_jax.models.pi0 import model_from_params, model_params
+from ravel_jax.models.serving import to_serving_layout
 from ravel_jax.observation import Observation
 from ravel_jax.policy import load_policy
 from ravel_jax.rolling import RollingConfig
@@ -139,6 +140,28 @@ def test_pieces_reproduce_the_prefill(model):
         np.testing.assert_array_equal(context.prefix_mask, reference.prefix_mask)
         np.testing.assert_allclose(context.kv_cache.k, reference.kv_cache.k, atol=1e-5, rtol=0)
         np.testing.assert_allclose(context.kv_cache.v, reference.kv_cache.v, atol=1e-5, rtol=0)
+
+
+def test_layer_pieces_run_unrolled_in_the_serving_layout_and_keep_the_prefills_values(model):
+    """A layer piece of a serving-layout model unrolls its layers, as the serving prefill does
+    (as a loop, the pieces' prefill took about 3 ms more GPU work on an H200, and its layer
+    piece compiles to 442 kernels for an H100 against 255 unrolled), and its context is the
+    serving prefill's."""
+    served = to_serving_layout(nnx.merge(*nnx.split(model)))
+    obs = observation(model.config, 0)
+    depth = model.config.vlm.depth
+
+    def pieced(m):
+        carry = run_piece(m, Piece(m.config.image_keys, None), start_carry(m, obs), obs)
+        return finish(run_piece(m, Piece((), (0, depth)), carry, obs))
+
+    def unrolls(m):  # of the scans over the VLM's layers (SigLIP's has another length)
+        eqns = jax.make_jaxpr(lambda: pieced(m))().jaxpr.eqns
+        return [e.params["unroll"] for e in eqns if e.primitive.name == "scan" and e.params["length"] == depth]
+
+    assert unrolls(served) == [depth] and unrolls(model) == [1]
+    context, reference = jax.jit(lambda: (pieced(served), served.prefill(obs)))()
+    np.testing.assert_allclose(context.kv_cache.kv, reference.kv_cache.kv, atol=1e-5, rtol=0)
 
 
 def test_plan_rejects_piece_counts_outside_the_units(model):

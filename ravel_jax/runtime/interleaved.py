@@ -14,7 +14,9 @@ K/V buffers that the layer pieces fill. `finish` turns a complete carry into the
 `PrefixContext` that `Pi0.prefill` returns.
 
 The layer pieces run `scan_layer_range`, so they work on either layout of the layer weights
-(stacked, as checkpoints hold them, or the serving layout `RollingPolicy` uses).
+(stacked, as checkpoints hold them, or the serving layout `RollingPolicy` uses), unrolled where
+the model's layers are (the serving layout: as a loop its layer piece compiled to 442 kernels
+for an H100 against 255, and the pieces' prefill took about 3 ms more GPU work on an H200).
 """
 
 from __future__ import annotations
@@ -143,7 +145,9 @@ def run_piece(model: Pi0, piece: Piece, carry: PrefillCarry, obs) -> PrefillCarr
         def body(layer, xs, _):
             return layer(xs, positions, mask, [None, None], None)
 
-        (tokens, _), piece_kv = scan_layer_range(llm.layers, body, [tokens, None], None, start, stop)
+        (tokens, _), piece_kv = scan_layer_range(
+            llm.layers, body, [tokens, None], None, start, stop, unroll=llm.unroll
+        )
         kv = jax.lax.dynamic_update_slice_in_dim(kv, piece_kv.kv, start, axis=0)
     return PrefillCarry(tokens, carry.input_mask, kv)
 
