@@ -85,39 +85,34 @@ def main(argv=None) -> None:
         return policy.merge(params).prefill(obs)
 
     cases = {"freed": (True, False), "held": (False, False), "held, new observation": (False, True)}
-    calls, sums = {}, {}
-    for label, options in variants:
-        jitted = jax.jit(prefill, compiler_options={**base_options, **options} or None)
-        calls[label, False] = lambda jitted=jitted: jitted(policy.params, obs)
+    calls, sums, paths = {}, {}, {}
+
+    def add(label: str, encode) -> None:
+        """Times `encode(observation)` as `label`: its calls on obs and on the new frames, warmed
+        up, and its output sum."""
+        calls[label, False] = lambda: encode(obs)
         count = iter(range(1 << 62))
-        calls[label, True] = lambda jitted=jitted, count=count: jitted(policy.params, frames[next(count) % len(frames)])
+        calls[label, True] = lambda: encode(frames[next(count) % len(frames)])
         for _ in range(3):
             out = jax.block_until_ready(calls[label, False]())
         sums[label] = checksum(out)
-        del out
         print(f"{label}: compiled, output sum {sums[label]:.6e}", flush=True)
-    paths = {}
+
+    for label, options in variants:
+        jitted = jax.jit(prefill, compiler_options={**base_options, **options} or None)
+        add(label, lambda o, jitted=jitted: jitted(policy.params, o))
+    others = []
     if args.stages:
-        calls["two_stages", False] = lambda: policy.encode_context(policy.params, obs)
-        count = iter(range(1 << 62))
-        calls["two_stages", True] = lambda: policy.encode_context(policy.params, frames[next(count) % len(frames)])
-        for _ in range(3):
-            out = jax.block_until_ready(calls["two_stages", False]())
-        sums["two_stages"] = checksum(out)
-        del out
-        variants.append(("two_stages", {}))
-        paths["two_stages"] = "RollingPolicy.encode_context: SigLIP, then the LLM"
+        others.append(("two_stages", "RollingPolicy.encode_context: SigLIP, then the LLM",
+                       lambda o: policy.encode_context(policy.params, o)))
     if args.encoder:
-        paths["encoder"] = "ContextEncoder"
         encoder = ContextEncoder(policy, policy.params)
-        calls["encoder", False] = lambda: encoder(obs)
-        count = iter(range(1 << 62))
-        calls["encoder", True] = lambda: encoder(frames[next(count) % len(frames)])
-        for _ in range(3):
-            out = jax.block_until_ready(calls["encoder", False]())
-        sums["encoder"] = checksum(out)
-        del out
-        variants.append(("encoder", {}))
+        others.append(("encoder", "ContextEncoder", encoder))
+    for label, path, encode in others:
+        add(label, encode)
+        variants.append((label, {}))
+        paths[label] = path
+    if args.encoder:
         working = encoder.working_buffers()
     base_label = variants[0][0]
     for label, total in sums.items():

@@ -301,6 +301,11 @@ PREFILL_GEMMS = ("cublas", "autotuned")
 PREFILL_COMPILER_OPTIONS = {"cublas": {"xla_gpu_enable_triton_gemm": False}, "autotuned": None}
 
 
+def _traced(tree) -> bool:
+    """Whether any leaf of `tree` is a tracer (the call is inside another transformation)."""
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
+
+
 class JitWithOptions:
     """`fn` jitted twice: with XLA `compiler_options` for calls from Python, and plain for calls
     traced inside another transformation (jax refuses compiler options on a nested jit; there
@@ -315,7 +320,7 @@ class JitWithOptions:
         )
 
     def __call__(self, *args):
-        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(args)):
+        if _traced(args):
             return self.traced(*args)
         return self.called(*args)
 
@@ -346,7 +351,7 @@ class TwoStagePrefill:
         self.whole, self.images, self.layers = whole, images, layers
 
     def __call__(self, params, obs, *rest):
-        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((params, obs, rest))):
+        if _traced((params, obs, rest)):
             return self.whole(params, obs, *rest)
         return self.layers(params, obs, self.images(params, obs), *rest)
 
@@ -443,6 +448,7 @@ class RollingPolicy:
     From Python, encode_context and encode_context_into run as two executables, SigLIP's and
     the LLM's (`TwoStagePrefill`): the host's launch of the LLM's graph, and its recording
     where its buffers moved, overlap SigLIP's work on the GPU.
+
     On a GPU each function runs as CUDA graphs, which XLA records again whenever a buffer they
     use has moved since the last call. A caller that keeps each context while the next one is
     encoded (the runtime's context worker) makes every prefill's outputs land elsewhere: the
@@ -451,11 +457,11 @@ class RollingPolicy:
     9.91 ms held against 9.95 freed). `encode_context_into` writes the context into the
     buffers of a donated spare instead, so that a caller that always passes back the same spare
     keeps the prefill's buffers where they were, and `copy_context` gives it a context of its
-    own to keep
-    (`ravel_jax.runtime.encoder.ContextEncoder` does both). Free the last step's actions (copy
-    them to the host, drop the array) before the next step, as `ravel_jax.runtime.action_loop`
-    does: a held array makes the next call's actions land elsewhere, and the re-recording cost
-    0.12 ms a step on an H100 (benchmarks/RESULTS.md, part O).
+    own to keep (`ravel_jax.runtime.encoder.ContextEncoder` does both). Free the last step's
+    actions (copy them to the host, drop the array) before the next step, as
+    `ravel_jax.runtime.action_loop` does: a held array makes the next call's actions land
+    elsewhere, and the re-recording cost 0.12 ms a step on an H100 (benchmarks/RESULTS.md,
+    part O).
     """
 
     def __init__(
