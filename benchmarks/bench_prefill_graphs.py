@@ -14,10 +14,8 @@ CUDA graphs: every kernel launched on its own) or
 `ravel_jax.runtime.ContextEncoder` over the policy's own prefill, which encodes into buffers of
 its own and hands out a copy (its working buffers must stay put through every call after the
 first; the benchmark checks). With --stages, one more: the policy's own `encode_context`, two
-executables (SigLIP's, then the LLM's; `ravel_jax.rolling.StagedPrefill`), where every variant
-runs the prefill as one. With --siglip-splits, one more per split point s: three executables,
-SigLIP's patch embedding and blocks 0..s-1, the rest of SigLIP, then the LLM
-(`RollingPolicy.staged_encode(s)`), over the same weights. The first variant is the baseline of the ratio column; the variants run in turns, `--rounds` times, in one process, on the same
+executables (SigLIP's, then the LLM's; `ravel_jax.rolling.TwoStagePrefill`), where every variant
+runs the prefill as one. The first variant is the baseline of the ratio column; the variants run in turns, `--rounds` times, in one process, on the same
 parameters and observation (copied to 4 sets of buffers for the new-observation case, before
 the timing); their outputs must agree.
 
@@ -67,11 +65,7 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--stages", action="store_true",
         help="also time the policy's own encode_context: two executables, SigLIP's and then the LLM's "
-        "(rolling.StagedPrefill), where every variant is the prefill as one",
-    )
-    parser.add_argument(
-        "--siglip-splits", default="",
-        help="comma-separated SigLIP blocks to cut the prefill's image stage after (RollingPolicy.staged_encode)",
+        "(rolling.TwoStagePrefill), where every variant is the prefill as one",
     )
     parser.add_argument("--calls", type=int, default=30, help="timed calls per variant, case and round")
     parser.add_argument("--rounds", type=int, default=2)
@@ -111,10 +105,6 @@ def main(argv=None) -> None:
     if args.stages:
         others.append(("two_stages", "RollingPolicy.encode_context: SigLIP, then the LLM",
                        lambda o: policy.encode_context(policy.params, o)))
-    for split in filter(None, args.siglip_splits.split(",")):
-        staged = policy.staged_encode(int(split))
-        others.append((f"split_{split}", f"staged_encode({split}): SigLIP cut after block {split}, then the LLM",
-                       lambda o, staged=staged: staged(policy.params, o)))
     if args.encoder:
         encoder = ContextEncoder(policy, policy.params)
         others.append(("encoder", "ContextEncoder", encoder))

@@ -31,22 +31,19 @@
 # table). Part Y: the adaRMS modulations
 # made on the layer kernels' spare programs against a baseline tree, spare tile variants, both
 # profiles, and XLA's own overlap of independent products (bench_streams; about 200 s).
-# Part Z: the prefill with SigLIP cut into two executables after block 4, 7, 10 or 13, so that
-# the GPU starts on a smaller first graph, against the two-stage prefill and the one program,
-# then the profiles of the two-stage prefill and of the cut after block 7 (about 300 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X|Y|Z
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X|Y
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X|Y|Z}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X|Y|Z}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X|Y}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X|Y}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -324,18 +321,6 @@ case $part in
             --variant no_graphs=xla_gpu_enable_command_buffer= --stages --encoder --results "$out/prefill_graphs.md"
         step runtime 170 bench_runtime.py --ticks 2000 --warmup 200 --pieces 2 --threads-pieces 1 \
             --results "$out/runtime.md"
-        ;;
-    Z)  # SigLIP's graph of 444 kernels started 0.92 ms after the call (H200, c9774d6): a first
-        # graph of the patch embedding and a few blocks starts sooner, and the rest of SigLIP's
-        # is launched while it runs
-        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step splits 240 bench_prefill_graphs.py --calls 40 --rounds 2 --variant one_executable= --stages \
-            --siglip-splits 4,7,10,13 --results "$out/splits.md"
-        for split in "" 7; do
-            step "profile${split:+_split_$split}" 90 profile_rolling.py --layout serving --attention pallas_layers \
-                --function encode_context --drop-outputs --steps 10 ${split:+--siglip-split $split} \
-                --results "$out/profiles.md"
-        done
         ;;
     Y)  # the adaRMS modulations made by the layer kernels' spare programs (spare_products),
         # against the baseline tree .bench_src/base (its commit in RAVEL_BASE_COMMIT; run with

@@ -129,18 +129,11 @@ def main(argv=None) -> None:
         help="free each call's outputs before the next call (as a control loop that has copied its "
         "actions out), instead of holding them through it",
     )
-    parser.add_argument(
-        "--siglip-split", type=int,
-        help="with --function encode_context: the prefill with SigLIP cut after this block "
-        "(RollingPolicy.staged_encode)",
-    )
     parser.add_argument("--hlo", help="file to write the compiled function's optimised HLO to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--results", help="Markdown file to append the tables to")
     args = parser.parse_args(argv)
     kernels_label = apply_kernel_arguments(args)
-    if args.siglip_split is not None and args.function != "encode_context":
-        parser.error("--siglip-split cuts the prefill: it needs --function encode_context")
 
     policy, obs = benchmark_policy(args.layout, args.attention, args.small)
     context = jax.block_until_ready(policy.encode_context(policy.params, obs))
@@ -155,8 +148,7 @@ def main(argv=None) -> None:
             actions, carry["state"] = fn(*fn_args())
             return actions
     else:
-        prefill = policy.encode_context if args.siglip_split is None else policy.staged_encode(args.siglip_split)
-        fn, fn_args = prefill, lambda: (policy.params, obs)
+        fn, fn_args = policy.encode_context, lambda: (policy.params, obs)
 
         def call():
             return fn(*fn_args())
@@ -187,8 +179,7 @@ def main(argv=None) -> None:
     host_top = per_name(host_events(trace))[: args.top]
     span, gaps = kernel_gaps(events, steps) if events else (0.0, [])
     publish(
-        f"{args.function} profile, {size_label(args.small)} {setup_label(args.layout, args.attention, kernels_label)}"
-        + ("" if args.siglip_split is None else f", SigLIP cut after block {args.siglip_split}"),
+        f"{args.function} profile, {size_label(args.small)} {setup_label(args.layout, args.attention, kernels_label)}",
         f"{provenance()}; {steps} calls under jax.profiler.trace"
         + ("; each call's outputs freed before the next." if args.drop_outputs else "; each call's outputs held through the next."),
         [

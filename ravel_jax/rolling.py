@@ -331,46 +331,36 @@ class JitWithOptions:
         return self.called._cache_size()
 
 
-class StagedPrefill:
-    """The prefill, called from Python, as executables dispatched back to back: `stages[0]
-    (params, obs)`, then each middle stage on its predecessor's output `(params, carry)`, then
-    the LLM stage `stages[-1](params, obs, image_tokens, *rest)`. Traced inside another
+class TwoStagePrefill:
+    """The prefill, called from Python, as two executables dispatched back to back: SigLIP's
+    image tokens (`images`), then the LLM over them (`layers`). Traced inside another
     transformation, and lowered for analysis (`lower`), it is one program (`whole`, a
-    JitWithOptions of the stages composed); all compute the same values.
+    JitWithOptions of the same function); all three compute the same values.
 
-    `RollingPolicy.staged_encode` makes them: SigLIP's image tokens, then the LLM over them;
-    or SigLIP cut after a block (`siglip_split`), then the rest of SigLIP, then the LLM.
-
-    On a GPU each executable runs as CUDA graphs, and the host's launch of a large graph holds
-    back its first kernel: at pi0.5 size the first of the one-program prefill's 708 kernels
-    started 1.33 ms after the call (H200), with SigLIP's 444 in a graph of their own 0.92 ms
-    after it, the LLM's graph launched while SigLIP ran. And a graph whose buffers moved is
-    recorded again on the host before it runs; the LLM's is recorded while SigLIP runs. With
-    each call's context held through the next (as a caller that keeps its last context), the
-    prefill in two executables took 9.91 ms against 12.80 as one program (0.77x); with contexts
-    freed, 0.97x and 1.01x in two leases (benchmarks/RESULTS.md, "The prefill in two
-    executables").
+    On a GPU each executable runs as CUDA graphs. The host's launch of a large graph holds back
+    its first kernel: at pi0.5 size the first of the one-program prefill's 708 kernels started
+    1.33 ms after the call (H200), with SigLIP's 444 in a graph of their own 0.92 ms after it,
+    the LLM's graph launched while SigLIP ran. And a graph whose buffers moved is recorded again
+    on the host before it runs; the LLM's is recorded while SigLIP runs. With each call's context
+    held through the next (as a caller that keeps its last context), the prefill took 9.91 ms
+    against 12.80 as one program (0.77x); with contexts freed, 0.97x and 1.01x in two leases
+    (benchmarks/RESULTS.md, "The prefill in two executables").
     """
 
-    def __init__(self, whole: JitWithOptions, stages: tuple):
-        if len(stages) < 2:
-            raise ValueError(f"StagedPrefill: expected at least 2 stages (images, LLM), got {len(stages)}")
-        self.whole, self.stages = whole, tuple(stages)
+    def __init__(self, whole: JitWithOptions, images, layers):
+        self.whole, self.images, self.layers = whole, images, layers
 
     def __call__(self, params, obs, *rest):
         if _traced((params, obs, rest)):
             return self.whole(params, obs, *rest)
-        carry = self.stages[0](params, obs)
-        for stage in self.stages[1:-1]:
-            carry = stage(params, carry)
-        return self.stages[-1](params, obs, carry, *rest)
+        return self.layers(params, obs, self.images(params, obs), *rest)
 
     def lower(self, *args):
         return self.whole.lower(*args)
 
     def _cache_size(self) -> int:
-        """The most executables any stage holds (1 once every call has the same shapes)."""
-        return max(stage._cache_size() for stage in self.stages)
+        """The most executables either stage holds (1 once every call has the same shapes)."""
+        return max(self.images._cache_size(), self.layers._cache_size())
 
 
 def prefill_only(path: tuple[str, ...]) -> bool:
@@ -455,10 +445,9 @@ class RollingPolicy:
     None for a model without offset conditioning. The two chunks are plain methods over two
     jitted functions each, so the prefill is compiled once, with its own options.
 
-    From Python, encode_context and encode_context_into run as executables of their own,
-    SigLIP's and the LLM's (`StagedPrefill`; SigLIP in two where `siglip_split` cuts it): the
-    host's launch of the LLM's graph, and its recording where its buffers moved, overlap
-    SigLIP's work on the GPU.
+    From Python, encode_context and encode_context_into run as two executables, SigLIP's and
+    the LLM's (`TwoStagePrefill`): the host's launch of the LLM's graph, and its recording
+    where its buffers moved, overlap SigLIP's work on the GPU.
 
     On a GPU each function runs as CUDA graphs, which XLA records again whenever a buffer they
     use has moved since the last call. A caller that keeps each context while the next one is
@@ -482,7 +471,6 @@ class RollingPolicy:
         layout: str = "stacked",
         attention: str = "xla",
         prefill_gemms: str | None = None,
-        siglip_split: int | None = None,
     ):
         """`layout`: "stacked" runs the model's own arrays as a layer scan (openpi's numerics,
         bit for bit); "serving" fuses the projection weights and unrolls the layers
@@ -494,10 +482,7 @@ class RollingPolicy:
         `ravel_jax.models.serving.set_attention`). The caller's `model` is left as
         it is.
         `prefill_gemms`: how the prefill executable's matrix products are compiled on a GPU,
-        one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout)`.
-        `siglip_split`: None runs the prefill as SigLIP's executable, then the LLM's; an int s
-        in 1..depth-1 cuts SigLIP after block s into two executables, so that the GPU starts
-        on a smaller first graph (`staged_encode`)."""
+        one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout)`."""
         if layout not in ("serving", "stacked"):
             raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
         prefill_gemms = default_prefill_gemms(layout) if prefill_gemms is None else prefill_gemms
@@ -537,6 +522,23 @@ class RollingPolicy:
         uses_offset = model_config.offset_conditioning
         merge = self.merge
         merge_step = functools.partial(self.merge, step_params=True)
+
+        def encode_context(params, obs) -> PrefixContext:
+            return merge(params).prefill(obs)
+
+        def encode_context_into(params, obs, spare) -> PrefixContext:
+            del spare  # donated: the context is written into its buffers
+            return merge(params).prefill(obs)
+
+        def encode_images(params, obs) -> list:
+            return merge(params).embed_images([obs.images[key] for key in model_config.image_keys])
+
+        def encode_layers(params, obs, image_tokens) -> PrefixContext:
+            return merge(params).prefill(obs, image_tokens)
+
+        def encode_layers_into(params, obs, image_tokens, spare) -> PrefixContext:
+            del spare
+            return merge(params).prefill(obs, image_tokens)
 
         def copy_context(context: PrefixContext) -> PrefixContext:
             return jax.tree.map(jnp.copy, context)
@@ -593,78 +595,24 @@ class RollingPolicy:
             return rolling_update(model, config, state, context, robot_state, p, fop_obs, table)
 
         self.prefill_gemms = prefill_gemms
-        self.siglip_split = siglip_split
-        self._stage_cache = {}
-        self.encode_context = self.staged_encode(siglip_split)
-        self.encode_context_into = self.staged_encode(siglip_split, into=True)
+        options = PREFILL_COMPILER_OPTIONS[prefill_gemms]
+        prefill_jit = functools.partial(jax.jit, compiler_options=options) if options else jax.jit
+        images = prefill_jit(encode_images)
+        self.encode_context = TwoStagePrefill(
+            JitWithOptions(encode_context, options), images, prefill_jit(encode_layers)
+        )
+        # keep_unused: the spare is never read, and jit would otherwise drop it, and the aliasing.
+        self.encode_context_into = TwoStagePrefill(
+            JitWithOptions(encode_context_into, options, donate_argnums=2, keep_unused=True),
+            images,
+            prefill_jit(encode_layers_into, donate_argnums=3, keep_unused=True),
+        )
         self.copy_context = jax.jit(copy_context)
         self.rolling_step = jax.jit(rolling_step, donate_argnums=1)
         self.modulation_table = jax.jit(modulation_table, static_argnums=2)
         self.rolling_step_table = jax.jit(rolling_step_table, donate_argnums=2)
         self.synchronous_updates = jax.jit(synchronous_updates, donate_argnums=1)
         self.denoise_chunk = jax.jit(denoise_chunk)
-
-    def staged_encode(self, siglip_split: int | None, *, into: bool = False) -> StagedPrefill:
-        """The prefill as a StagedPrefill: SigLIP, then the LLM; or with `siglip_split` s
-        (0 < s < SigLIP's depth), SigLIP's patch embedding and blocks 0..s-1, then the rest of
-        SigLIP, then the LLM. `into`: the LLM stage (and `whole`) take a spare context last and
-        write into its donated buffers (`encode_context_into`). The constructor makes
-        `encode_context` and `encode_context_into` here; other split points over the same
-        weights are for comparing them (benchmarks/bench_prefill_graphs.py). Each stage is
-        jitted once per policy: the image stages are shared with and without `into`, the LLM
-        stage across split points."""
-        image_fns, image_stages = self._image_stages(siglip_split)
-        layers, layers_jit = self._layers_stage(into)
-        options = PREFILL_COMPILER_OPTIONS[self.prefill_gemms]
-
-        def whole(params, obs, *spare) -> PrefixContext:
-            carry = image_fns[0](params, obs)
-            for fn in image_fns[1:]:
-                carry = fn(params, carry)
-            return layers(params, obs, carry, *spare)
-
-        # keep_unused: the spare is never read, and jit would otherwise drop it, and the aliasing.
-        whole_args = dict(donate_argnums=2, keep_unused=True) if into else {}
-        return StagedPrefill(JitWithOptions(whole, options, **whole_args), (*image_stages, layers_jit))
-
-    def _image_stages(self, siglip_split: int | None) -> tuple[list, list]:
-        """The image stages of one split point (see `staged_encode`): as functions, and jitted."""
-        cache = self._stage_cache
-        if ("images", siglip_split) in cache:
-            return cache["images", siglip_split]
-        depth = self.model_config.vision.depth
-        if siglip_split is not None and not (isinstance(siglip_split, int) and 0 < siglip_split < depth):
-            raise ValueError(f"siglip_split must be None or an int in 1..{depth - 1} (SigLIP's blocks), got {siglip_split!r}")
-        merge, keys = self.merge, self.model_config.image_keys
-
-        def images(params, obs) -> list:
-            return merge(params).embed_images([obs.images[key] for key in keys])
-
-        def images_head(params, obs) -> Array:
-            return merge(params).embed_images_split([obs.images[key] for key in keys], siglip_split)
-
-        def images_tail(params, hidden) -> list:
-            return merge(params).finish_images(hidden, siglip_split, len(keys))
-
-        fns = [images] if siglip_split is None else [images_head, images_tail]
-        options = PREFILL_COMPILER_OPTIONS[self.prefill_gemms]
-        cache["images", siglip_split] = fns, [jax.jit(fn, compiler_options=options) for fn in fns]
-        return cache["images", siglip_split]
-
-    def _layers_stage(self, into: bool):
-        """The LLM stage `layers(params, obs, image_tokens[, spare])` (see `staged_encode`): as a
-        function, and jitted (donating the spare where `into`)."""
-        if ("layers", into) not in self._stage_cache:
-            merge = self.merge
-
-            def layers(params, obs, image_tokens, *spare) -> PrefixContext:
-                del spare  # donated: the context is written into its buffers
-                return merge(params).prefill(obs, image_tokens)
-
-            donate = dict(donate_argnums=3, keep_unused=True) if into else {}
-            options = PREFILL_COMPILER_OPTIONS[self.prefill_gemms]
-            self._stage_cache["layers", into] = layers, jax.jit(layers, compiler_options=options, **donate)
-        return self._stage_cache["layers", into]
 
     def synchronous_chunk(self, params, state: RollingState, obs, delta0=0.0):
         """The paper's synchronous protocol: one prefill, then K updates with p = 0..K-1 ->

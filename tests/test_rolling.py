@@ -213,50 +213,15 @@ def test_encode_context_is_two_executables_with_the_one_program_prefills_values(
     _, model = models
     policy = RollingPolicy(model, RollingConfig(num_slots=5, actions_per_slot=2))
     prefill = policy.encode_context
-    assert len(prefill.stages) == 2
     for seed in range(2):
         obs = random_observation(model.config, seed)
         for got, expected in zip(jax.tree.leaves(prefill(policy.params, obs)), jax.tree.leaves(prefill.whole(policy.params, obs)), strict=True):
             np.testing.assert_array_equal(np.asarray(got), np.asarray(expected))
-    images, layers = prefill.stages
-    assert images._cache_size() == 1 and layers._cache_size() == 1
-    tokens = images(policy.params, obs)
+    assert prefill.images._cache_size() == 1 and prefill.layers._cache_size() == 1
+    tokens = prefill.images(policy.params, obs)
     assert len(tokens) == len(model.config.image_keys)
     with pytest.raises(ValueError, match=r"image_tokens: expected one array per camera \('base_0_rgb'.*found 2"):
-        layers(policy.params, obs, tokens[:2])
-
-
-def test_siglip_split_prefill_is_three_executables_computing_the_unsplit_context(models):
-    """With siglip_split SigLIP runs as two executables (patch embedding and its first blocks,
-    then the rest), then the LLM: the context is its own one program's bit for bit and the
-    unsplit prefill's to float32 rounding, encode_context_into shares the image stages, the
-    hidden state between them is SigLIP's width, and a split outside SigLIP's blocks is
-    refused by name."""
-    _, model = models
-    config = RollingConfig(num_slots=5, actions_per_slot=2)
-    unsplit = RollingPolicy(model, config)
-    policy = RollingPolicy(model, config, siglip_split=1)
-    prefill = policy.encode_context
-    assert len(prefill.stages) == 3
-    assert policy.encode_context_into.stages[:2] == prefill.stages[:2]
-    assert policy.staged_encode(None).stages[-1] is prefill.stages[-1]
-    obs = random_observation(model.config, 5)
-    split = prefill(policy.params, obs)
-    for got, expected in zip(jax.tree.leaves(split), jax.tree.leaves(prefill.whole(policy.params, obs)), strict=True):
-        np.testing.assert_array_equal(np.asarray(got), np.asarray(expected))
-    for got, expected in zip(jax.tree.leaves(split), jax.tree.leaves(unsplit.encode_context(unsplit.params, obs)), strict=True):
-        np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-5, atol=1e-5)
-    hidden = prefill.stages[0](policy.params, obs)
-    cameras = len(model.config.image_keys)
-    assert hidden.shape == (cameras, model.config.vision.num_patches, model.config.vision.width)
-    spare = policy.copy_context(split)
-    into = policy.encode_context_into(policy.params, obs, spare)
-    for got, expected in zip(jax.tree.leaves(into), jax.tree.leaves(split), strict=True):
-        np.testing.assert_array_equal(np.asarray(got), np.asarray(expected))
-    depth = model.config.vision.depth
-    for bad in (0, depth, 1.5):
-        with pytest.raises(ValueError, match=rf"siglip_split must be None or an int in 1..{depth - 1}.*got {bad}"):
-            RollingPolicy(model, config, siglip_split=bad)
+        prefill.layers(policy.params, obs, tokens[:2])
 
 
 def test_synchronous_chunk_is_k_rolling_steps_with_offsets_0_to_k_minus_1(random_model):

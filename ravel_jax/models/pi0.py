@@ -106,18 +106,6 @@ class Pi0(nnx.Module):
         tokens = self.PaliGemma.img(jnp.concatenate(list(images), axis=0))
         return list(jnp.split(tokens, len(images), axis=0))
 
-    def embed_images_split(self, images: Sequence[Array], split: int) -> Array:
-        """`embed_images` cut after SigLIP's block `split` (0 < split < depth): the hidden
-        state [C * B, P_img, W] of the C camera batches, for `finish_images` to complete (the
-        two run as executables of their own in a staged prefill)."""
-        return self.PaliGemma.img.encode_split(jnp.concatenate(list(images), axis=0), split)
-
-    def finish_images(self, hidden: Array, split: int, num_cameras: int) -> list[Array]:
-        """`embed_images`' tokens [B, P_img, D] per camera from `embed_images_split`'s hidden
-        state of `num_cameras` camera batches."""
-        tokens = self.PaliGemma.img.finish_split(hidden, split)
-        return list(jnp.split(tokens, num_cameras, axis=0))
-
     def embed_prefix(self, obs, image_tokens: Sequence[Array] | None = None) -> tuple[Array, Array, Array]:
         """Image tokens of every camera, then text. Returns tokens [B, P, D], input mask [B, P],
         ar mask [P] (all False: the prefix attends bidirectionally). `image_tokens`: obs's

@@ -18,7 +18,7 @@ from flax import nnx
 
 from ravel_jax.config import SiglipConfig
 from ravel_jax.models.linear import Dense, compute_dtype, dense, lecun_normal, zeros
-from ravel_jax.models.scan import scan_layer_range, scan_layers
+from ravel_jax.models.scan import scan_layers
 
 Array = jax.Array
 LAYER_NORM_EPS = 1e-6
@@ -150,24 +150,15 @@ class Transformer(nnx.Module):
     def __init__(self, config: SiglipConfig, *, rngs, dtype):
         self.encoderblock = EncoderBlock(config, rngs=rngs, dtype=dtype)
         self.encoder_norm = LayerNorm(config.width)
-        self.depth = config.depth
         # Straight-line blocks instead of a scan (the serving layout, ravel_jax.models.serving).
         self.unroll = False
 
     def __call__(self, x: Array) -> Array:
-        x, _ = scan_layers(self.encoderblock, _block_body, x, unroll=self.unroll)
+        def body(block, x, _):
+            return block(x), None
+
+        x, _ = scan_layers(self.encoderblock, body, x, unroll=self.unroll)
         return self.encoder_norm(x)
-
-    def blocks(self, x: Array, start: int, stop: int) -> Array:
-        """x [B, P, W] through blocks start..stop-1 only (`scan_layer_range`: the carry passes
-        an optimisation barrier on the way in and out), without the final norm."""
-        if not 0 <= start <= stop <= self.depth:
-            raise ValueError(f"SigLIP blocks {start}..{stop - 1}: the tower has blocks 0..{self.depth - 1}")
-        return scan_layer_range(self.encoderblock, _block_body, x, None, start, stop, unroll=self.unroll)[0]
-
-
-def _block_body(block: EncoderBlock, x: Array, _) -> tuple[Array, None]:
-    return block(x), None
 
 
 class PatchEmbedding(nnx.Module):
@@ -205,24 +196,9 @@ class Siglip(nnx.Module):
         self.dtype = dtype
 
     def __call__(self, images: Array) -> Array:
-        return self.head(self.Transformer(self.embed_patches(images)))
-
-    def embed_patches(self, images: Array) -> Array:
-        """images [B, 224, 224, 3] -> the first block's input [B, P, W] in the activation
-        dtype: the patch conv plus the position embedding."""
         x = self.embedding(images)
         b, h, w, c = x.shape
+        # x: [B, P, W]
         x = x.reshape(b, h * w, c) + self.pos_embedding[...].astype(jnp.float32)
-        return x.astype(self.dtype)
-
-    def encode_split(self, images: Array, split: int) -> Array:
-        """The first part of `__call__` cut after block `split` (0 < split < depth): the
-        hidden state [B, P, W] after blocks 0..split-1. `finish_split` completes it."""
-        return self.Transformer.blocks(self.embed_patches(images), 0, split)
-
-    def finish_split(self, hidden: Array, split: int) -> Array:
-        """The tokens [B, P, D] of `encode_split(images, split)`'s hidden state: blocks split
-        on, the final norm and the head. The two parts compute `__call__`'s function, with
-        optimisation barriers at the cut (XLA fuses nothing across it)."""
-        x = self.Transformer.blocks(hidden, split, self.Transformer.depth)
-        return self.head(self.Transformer.encoder_norm(x))
+        x = self.Transformer(x.astype(self.dtype))
+        return self.head(x)
