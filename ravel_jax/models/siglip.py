@@ -93,12 +93,17 @@ class MultiHeadDotProductAttention(nnx.Module):
 
         In the serving layout (`ravel_jax.models.serving`) the three projections are one
         matrix `qkv.w` [W, 3NH] (columns: q, k, v; heads within each) with bias `qkv.b` [3NH].
+        Its product goes through [3, B, N, P, H], heads-major as the attention's batched GEMMs
+        read it, and back: the values are the same, but XLA then moves the product once per
+        layer (one transpose with the bias, k and v read in place), where slices of
+        [B, P, 3, N, H] made it transpose all of it twice (deviceless H100 compile).
         """
         if hasattr(self, "qkv"):
             b, p, _ = x.shape
             y = dense(x, self.qkv.w[...], self.qkv.b[...], self.dtype, bias_apart=self.bias_apart)
-            y = y.reshape(b, p, 3, -1, self.head_dim)
-            return y[:, :, 0], y[:, :, 1], y[:, :, 2]
+            heads_major = y.reshape(b, p, 3, -1, self.head_dim).transpose(2, 0, 3, 1, 4)
+            q, k, v = (part.transpose(0, 2, 1, 3) for part in heads_major)
+            return q, k, v
         return self.query(x), self.key(x), self.value(x)
 
     def __call__(self, x: Array) -> Array:
