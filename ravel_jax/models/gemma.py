@@ -227,6 +227,23 @@ def einsum_attention(q: Array, k: Array, v: Array, mask: Array) -> Array:
     return jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, h)
 
 
+def token_major_attention(q: Array, k: Array, v: Array, mask: Array) -> Array:
+    """`einsum_attention` with each KV head's query rows token-major, (T, G) as q [B, T, N, H]
+    stores them, instead of openpi's (G, T): the same products and softmax (the serving
+    layout's). With one KV head (Gemma 2B's) both products are then plain GEMMs over
+    [T * G, H] rows, the softmax runs along contiguous keys, and the output is already
+    [B, T, N, H]: the deviceless H100 compile of a prefill layer has no transpose left (openpi's
+    order made XLA write the PV product as [H, G * T] and transpose it, 4 MB each way)."""
+    b, t, n, h = q.shape
+    q = q.reshape(b, t, k.shape[2], n // k.shape[2], h)
+    # logits, probs: [B, K, T, G, S]
+    logits = jnp.einsum("BTKGH,BSKH->BKTGS", q, k, preferred_element_type=jnp.float32)
+    logits = jnp.where(mask[:, None, :, None, :], logits, MASK_VALUE)
+    probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype)
+    encoded = jnp.einsum("BKTGS,BSKH->BKTGH", probs, v)
+    return jnp.moveaxis(encoded, 1, 2).reshape(b, t, n, h)
+
+
 class Attention(nnx.Module):
     """The shared attention; `q_einsum`/`kv_einsum`/`attn_vec_einsum` per expert (`_1`: expert 1)."""
 
@@ -333,6 +350,8 @@ class Attention(nnx.Module):
             if cache is None:
                 attends = jnp.any(mask, axis=-1)[:, :, None, None]
                 encoded = jnp.where(attends, encoded, jnp.zeros((), encoded.dtype))
+        elif hasattr(self, "qkv_proj"):
+            encoded = token_major_attention(q, k, v, mask)
         else:
             encoded = einsum_attention(q, k, v, mask)
         return self._outputs(xs, encoded), new_kv
