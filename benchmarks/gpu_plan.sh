@@ -6,7 +6,8 @@
 # both GEMM backends, and the step with 1,024 keys (the rolling step's key count, 978, makes XLA
 # pad the probabilities and v per layer on the compile-only H100; 1,024 does not). Part E, for
 # a warm machine after A: the step under exhaustive Triton tiling search, and the profile of the
-# cuBLAS prefill. Part F: the prefill against a baseline tree in the same lease. Part G: the
+# cuBLAS prefill. Part F: the prefill against a baseline tree in the same lease, rows in turns and
+# both profiles. Part G: the
 # Pallas decode attention, alone and in the step against xla attention, and the pallas step's
 # profile (the step rows only: about 350 s). Part H: the step with the Pallas layers against
 # xla attention, the layers' products alone over tilings, and the Pallas layers' profile
@@ -89,16 +90,26 @@ case $part in
         ;;
     F)  # the prefill against a baseline tree, .bench_src/base (carried; ignored by git):
         #   git archive BASE ravel_jax benchmarks | tar -x -C .bench_src/base
-        # and RAVEL_BASE_COMMIT=BASE. At 4d78fa3 SigLIP's biases sat in cuBLASLt epilogues.
+        # and RAVEL_BASE_COMMIT=BASE; the two trees' rows in turns, two rounds, then both
+        # profiles (about 420 s). For f524686 and 80e1578 (SigLIP's q/k/v heads-major, Gemma's
+        # attention token-major: 17 transposes fewer, compile-only) against 43dba9e.
         : "${RAVEL_BASE_COMMIT:?set it to the commit of the baseline tree}"
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step prefill 270 bench_rolling.py --layout serving --prefill-repeats 30 \
-            --rows encode_context,sync_full_10,first_action_rolling,siglip_x3,llm_prefill \
-            --results "$out/prefill.md"
+        for round in 1 2; do
+            (cd ../.bench_src/base/benchmarks && PYTHONPATH=$PWD/..:$PWD RAVEL_COMMIT=$RAVEL_BASE_COMMIT \
+                step prefill_base 110 bench_rolling.py --layout serving --attention pallas_layers \
+                --prefill-repeats 30 --rows encode_context,siglip_x3,llm_prefill,sync_full_10 \
+                --label "baseline tree, round $round" --results "$out/prefill.md"
+            )
+            step prefill 110 bench_rolling.py --layout serving --attention pallas_layers --prefill-repeats 30 \
+                --rows encode_context,siglip_x3,llm_prefill,sync_full_10 --label "round $round" --results "$out/prefill.md"
+        done
         (cd ../.bench_src/base/benchmarks && PYTHONPATH=$PWD/..:$PWD RAVEL_COMMIT=$RAVEL_BASE_COMMIT \
-            step prefill_base 200 bench_rolling.py --layout serving --prefill-repeats 30 \
-            --rows encode_context,sync_full_10 --label "baseline tree" --results "$out/prefill_base.md"
+            step profile_base 80 profile_rolling.py --layout serving --attention pallas_layers \
+            --function encode_context --drop-outputs --steps 10 --top 16 --results "$out/profiles.md"
         )
+        step profile 80 profile_rolling.py --layout serving --attention pallas_layers --function encode_context \
+            --drop-outputs --steps 10 --top 16 --results "$out/profiles.md"
         ;;
     G)  # the Pallas decode attention (split over keys, 228 launches a step against 318) alone,
         # then in the step against xla attention, each variant in its own process, then the
