@@ -7,8 +7,8 @@
 # pad the probabilities and v per layer on the compile-only H100; 1,024 does not). Part E, for
 # a warm machine after A: the step under exhaustive Triton tiling search, and the profile of the
 # cuBLAS prefill. Part F: the prefill against a baseline tree in the same lease, rows in turns and
-# both profiles. Part G: the
-# Pallas decode attention, alone and in the step against xla attention, and the pallas step's
+# both profiles. Part G: the Pallas decode attention, alone and in the step against xla
+# attention, and the pallas step's
 # profile (the step rows only: about 350 s). Part H: the step with the Pallas layers against
 # xla attention, the layers' products alone over tilings, and the Pallas layers' profile
 # (about 450 s). Part I, after H: the goal rows under pallas_layers, with xla's as the

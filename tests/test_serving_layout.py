@@ -223,7 +223,7 @@ def test_serving_layout_unrolls_the_synchronous_steps(random_model):
 
 
 @pytest.mark.parametrize("kv_heads", [1, 2])
-def test_token_major_attention_is_openpis_attention(kv_heads):
+def test_token_major_einsum_attention_is_openpis_attention(kv_heads):
     """The serving layout's attention (query rows token-major) gives openpi's einsum attention,
     with one KV head (Gemma 2B's, where XLA needs no transpose) and with grouped heads (where
     the output's KV-head axis moves back), masked keys and a fully masked query row alike."""
@@ -233,6 +233,6 @@ def test_token_major_attention_is_openpis_attention(kv_heads):
     k = jax.random.normal(keys[1], (b, s, kv_heads, h))
     v = jax.random.normal(keys[2], (b, s, kv_heads, h))
     mask = jax.random.bernoulli(keys[3], 0.7, (b, t, s)).at[0, 2].set(False)
-    got = gemma.token_major_attention(q, k, v, mask)
+    got = gemma.einsum_attention(q, k, v, mask, token_major=True)
     assert got.shape == (b, t, n, h)
     np.testing.assert_allclose(got, gemma.einsum_attention(q, k, v, mask), rtol=1e-5, atol=1e-6)

@@ -215,33 +215,29 @@ def apply_rope(x: Array, positions: Array) -> Array:
     return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)
 
 
-def einsum_attention(q: Array, k: Array, v: Array, mask: Array) -> Array:
+def einsum_attention(q: Array, k: Array, v: Array, mask: Array, *, token_major: bool = False) -> Array:
     """openpi's attention: q [B, T, N, H] (RoPE applied, scaled), k and v [B, S, K, H], mask
-    [B, T, S] -> [B, T, N, H]; logits and softmax in float32, probabilities cast to k's dtype."""
+    [B, T, S] -> [B, T, N, H]; logits and softmax in float32, probabilities cast to k's dtype.
+
+    `token_major` (the serving layout's) orders each KV head's query rows (T, G), as q stores
+    them, instead of openpi's (G, T): the same products and softmax. With one KV head (Gemma
+    2B's) both products are then plain GEMMs over [T * G, H] rows, the softmax runs along
+    contiguous keys, and the output is already [B, T, N, H]: the deviceless H100 compile of a
+    prefill layer has no transpose left (openpi's order made XLA write the PV product as
+    [H, G * T] and transpose it, 4 MB each way)."""
     b, t, n, h = q.shape
     q = q.reshape(b, t, k.shape[2], n // k.shape[2], h)
-    # logits, probs: [B, K, G, T, S]
-    logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
-    logits = jnp.where(mask[:, None, None, :, :], logits, MASK_VALUE)
+    # logits, probs: [B, K, G, T, S], or [B, K, T, G, S] token-major
+    rows = "TG" if token_major else "GT"
+    logits = jnp.einsum(f"BTKGH,BSKH->BK{rows}S", q, k, preferred_element_type=jnp.float32)
+    row_mask = mask[:, None, :, None, :] if token_major else mask[:, None, None, :, :]
+    logits = jnp.where(row_mask, logits, MASK_VALUE)
     probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype)
-    return jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, h)
-
-
-def token_major_attention(q: Array, k: Array, v: Array, mask: Array) -> Array:
-    """`einsum_attention` with each KV head's query rows token-major, (T, G) as q [B, T, N, H]
-    stores them, instead of openpi's (G, T): the same products and softmax (the serving
-    layout's). With one KV head (Gemma 2B's) both products are then plain GEMMs over
-    [T * G, H] rows, the softmax runs along contiguous keys, and the output is already
-    [B, T, N, H]: the deviceless H100 compile of a prefill layer has no transpose left (openpi's
-    order made XLA write the PV product as [H, G * T] and transpose it, 4 MB each way)."""
-    b, t, n, h = q.shape
-    q = q.reshape(b, t, k.shape[2], n // k.shape[2], h)
-    # logits, probs: [B, K, T, G, S]
-    logits = jnp.einsum("BTKGH,BSKH->BKTGS", q, k, preferred_element_type=jnp.float32)
-    logits = jnp.where(mask[:, None, :, None, :], logits, MASK_VALUE)
-    probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype)
-    encoded = jnp.einsum("BKTGS,BSKH->BKTGH", probs, v)
-    return jnp.moveaxis(encoded, 1, 2).reshape(b, t, n, h)
+    if token_major:
+        encoded = jnp.moveaxis(jnp.einsum("BKTGS,BSKH->BKTGH", probs, v), 1, 2)
+    else:
+        encoded = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v)
+    return encoded.reshape(b, t, n, h)
 
 
 class Attention(nnx.Module):
@@ -350,10 +346,9 @@ class Attention(nnx.Module):
             if cache is None:
                 attends = jnp.any(mask, axis=-1)[:, :, None, None]
                 encoded = jnp.where(attends, encoded, jnp.zeros((), encoded.dtype))
-        elif hasattr(self, "qkv_proj"):
-            encoded = token_major_attention(q, k, v, mask)
         else:
-            encoded = einsum_attention(q, k, v, mask)
+            # Token-major rows in the serving layout, whose fused projections it holds.
+            encoded = einsum_attention(q, k, v, mask, token_major=hasattr(self, "qkv_proj"))
         return self._outputs(xs, encoded), new_kv
 
     def _outputs(self, xs: Sequence[Array | None], encoded: Array) -> list[Array | None]:
