@@ -50,6 +50,8 @@ def test_serving_layout_matches_stacked(model):
     siglip_attention = serving_model.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0
     assert hasattr(siglip_attention, "qkv") and hasattr(siglip_attention, "out_proj")
     assert not hasattr(siglip_attention, "out")
+    embedding = serving_model.PaliGemma.img.embedding
+    assert hasattr(embedding, "matrix") and not hasattr(embedding, "kernel")
     for a, b in zip(stacked, outputs(serving_model, obs)):
         # f32 summation order only (values up to ~10 at this weight scale); a misplaced
         # projection column moves them by ~1.
@@ -75,6 +77,9 @@ def test_serving_layout_holds_the_same_weights_rearranged(model):
     out = serving.PaliGemma.img.Transformer.encoderblock.MultiHeadDotProductAttention_0.out_proj
     np.testing.assert_array_equal(np.asarray(out.w[3]), np.asarray(attn.out.kernel[3]).reshape(-1, width))
     np.testing.assert_array_equal(np.asarray(out.b[3]), np.asarray(attn.out.bias[3]))
+    kernel = np.asarray(model.PaliGemma.img.embedding.kernel[...])  # [p, p, 3, W]
+    matrix = np.asarray(serving.PaliGemma.img.embedding.matrix[...])  # [p p 3, W]
+    np.testing.assert_array_equal(matrix[(2 * kernel.shape[1] + 5) * 3 + 1], kernel[2, 5, 1])
 
 
 def test_attention_choice_is_checked_and_leaves_the_callers_model(model):

@@ -12,6 +12,8 @@ array per layer) but
 - fuses SigLIP's query / key / value into one [L, W, 3NH] matrix `qkv` (with its bias) and
   flattens its output projection to [L, NH, W] (`out_proj`), which the GEMM reads as stored
   (the [L, N, H, W] kernel cost one weight transpose per layer per encode);
+- computes SigLIP's patch conv as a GEMM over the image cut into patches (`matrix` [p p 3, W]
+  for the HWIO kernel);
 - runs both layer stacks unrolled (straight-line code, no loop to sync on), and with them the
   K steps of the synchronous paths (`Pi0.denoise`, `RollingPolicy.synchronous_chunk`).
 
@@ -145,4 +147,9 @@ def to_serving_layout(model) -> Any:
     if not tower.unroll:
         fuse_siglip_projections(tower.encoderblock)
         tower.unroll = True
+    embedding = model.PaliGemma.img.embedding
+    if not hasattr(embedding, "matrix"):
+        kernel = embedding.kernel[...]
+        embedding.matrix = nnx.Param(kernel.reshape(-1, kernel.shape[-1]))
+        del embedding.kernel
     return model

@@ -167,7 +167,13 @@ class Transformer(nnx.Module):
 
 
 class PatchEmbedding(nnx.Module):
-    """Patch conv, kernel [p, p, 3, W] (HWIO), stride p, VALID; computed in float32."""
+    """Patch conv, kernel [p, p, 3, W] (HWIO), stride p, VALID; computed in float32.
+
+    In the serving layout (`ravel_jax.models.serving`) the kernel is `matrix` [p p 3, W] (rows
+    in the kernel's (dy, dx, channel) order) and the conv is a GEMM over the image cut into
+    patches: the same products, summed in another order. On a GPU the conv was a cuDNN
+    implicit GEMM with a layout conversion beside it.
+    """
 
     def __init__(self, config: SiglipConfig, *, rngs):
         p = config.patch_size
@@ -178,13 +184,22 @@ class PatchEmbedding(nnx.Module):
     def __call__(self, images: Array) -> Array:
         # images: [B, 224, 224, 3] -> [B, 16, 16, W]
         p = self.patch_size
-        out = jax.lax.conv_general_dilated(
-            images.astype(jnp.float32),
-            self.kernel[...].astype(jnp.float32),
-            window_strides=(p, p),
-            padding="VALID",
-            dimension_numbers=("NHWC", "HWIO", "NHWC"),
-        )
+        images = images.astype(jnp.float32)
+        if hasattr(self, "matrix"):
+            b, h, w, c = images.shape
+            rows, cols = h // p, w // p
+            # VALID: pixels past the last whole patch are left out, as the conv leaves them.
+            patches = images[:, : rows * p, : cols * p].reshape(b, rows, p, cols, p, c)
+            patches = patches.transpose(0, 1, 3, 2, 4, 5).reshape(b, rows, cols, p * p * c)
+            out = jnp.dot(patches, self.matrix[...].astype(jnp.float32))
+        else:
+            out = jax.lax.conv_general_dilated(
+                images,
+                self.kernel[...].astype(jnp.float32),
+                window_strides=(p, p),
+                padding="VALID",
+                dimension_numbers=("NHWC", "HWIO", "NHWC"),
+            )
         return out + self.bias[...].astype(jnp.float32)
 
 
