@@ -89,29 +89,35 @@ class MultiHeadDotProductAttention(nnx.Module):
         self.bias_apart = False
 
     def _project(self, x: Array) -> tuple[Array, Array, Array]:
-        """q, k, v [B, P, N, H] of x [B, P, W].
+        """q / sqrt(H), k, v [B, P, N, H] of x [B, P, W]; the division in the activation dtype.
 
         In the serving layout (`ravel_jax.models.serving`) the three projections are one
         matrix `qkv.w` [W, 3NH] (columns: q, k, v; heads within each) with bias `qkv.b` [3NH].
         Its product goes through [3, B, N, P, H], heads-major as the attention's batched GEMMs
         read it, and back: the values are the same, but XLA then moves the product once per
         layer (one transpose with the bias, k and v read in place), where slices of
-        [B, P, 3, N, H] made it transpose all of it twice (deviceless H100 compile).
+        [B, P, 3, N, H] made it transpose all of it twice (deviceless H100 compile). q's
+        division is that transpose's too: the product is divided by [sqrt(H), 1, 1] along its
+        q/k/v axis (k and v divided by one, exactly), where dividing the slice q was a kernel
+        of its own in every layer (26 a call, about 60 us of an H200's prefill).
         """
+        root = jnp.sqrt(self.head_dim)
         if hasattr(self, "qkv"):
             b, p, _ = x.shape
             y = dense(x, self.qkv.w[...], self.qkv.b[...], self.dtype, bias_apart=self.bias_apart)
-            heads_major = y.reshape(b, p, 3, -1, self.head_dim).transpose(2, 0, 3, 1, 4)
+            y = y.reshape(b, p, 3, -1, self.head_dim)
+            divisor = jnp.stack([root, 1.0, 1.0]).astype(y.dtype)
+            heads_major = (y / divisor[:, None, None]).transpose(2, 0, 3, 1, 4)
             q, k, v = (part.transpose(0, 2, 1, 3) for part in heads_major)
             return q, k, v
-        return self.query(x), self.key(x), self.value(x)
+        q = self.query(x)
+        return q / root.astype(q.dtype), self.key(x), self.value(x)
 
     def __call__(self, x: Array) -> Array:
-        # q, k, v: [B, P, N, H]
+        # q, k, v: [B, P, N, H]; q is scaled.
         q, k, v = self._project(x)
-        q = q / jnp.sqrt(self.head_dim).astype(q.dtype)
         if self.implementation == "cudnn":
-            # encoded: [B, P, N, H]; q is already scaled.
+            # encoded: [B, P, N, H].
             encoded = jax.nn.dot_product_attention(q, k, v, scale=1.0, implementation="cudnn")
         else:
             # logits, probs: [B, N, P, P]
