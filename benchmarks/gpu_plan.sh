@@ -91,13 +91,13 @@ case $part in
     F)  # the prefill against a baseline tree, .bench_src/base (carried; ignored by git):
         #   git archive BASE ravel_jax benchmarks | tar -x -C .bench_src/base
         # and RAVEL_BASE_COMMIT=BASE; the two trees' rows in turns, two rounds, then both
-        # profiles (about 420 s). For f524686 and 80e1578 (SigLIP's q/k/v heads-major, Gemma's
-        # attention token-major: 17 transposes fewer, compile-only) against 43dba9e.
+        # profiles (about 420 s). The first step runs on a cold machine (CUDA's start and the
+        # compiles without a cache): at 110 s it was cut off without a row on an H200 (ca7bf5e).
         : "${RAVEL_BASE_COMMIT:?set it to the commit of the baseline tree}"
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         for round in 1 2; do
             (cd ../.bench_src/base/benchmarks && PYTHONPATH=$PWD/..:$PWD RAVEL_COMMIT=$RAVEL_BASE_COMMIT \
-                step prefill_base 110 bench_rolling.py --layout serving --attention pallas_layers \
+                step prefill_base $((round==1?200:110)) bench_rolling.py --layout serving --attention pallas_layers \
                 --prefill-repeats 30 --rows encode_context,siglip_x3,llm_prefill,sync_full_10 \
                 --label "baseline tree, round $round" --results "$out/prefill.md"
             )
