@@ -152,13 +152,15 @@ def random_observation(config: Pi0Config, seed: int) -> Observation:
     )
 
 
-def benchmark_policy(layout: str, attention: str, small: bool) -> tuple[RollingPolicy, Observation]:
+def benchmark_policy(
+    layout: str, attention: str, small: bool, prefill_gemms: str | None = None
+) -> tuple[RollingPolicy, Observation]:
     """The profiling scripts' RollingPolicy of K = 10 slots of h = 1 over `random_params` of
-    `benchmark_model_config` (200 text tokens), in `layout` with `attention`, and a random
-    observation of batch 1."""
+    `benchmark_model_config` (200 text tokens), in `layout` with `attention` (and
+    `prefill_gemms`, None for the layout's default), and a random observation of batch 1."""
     config = benchmark_model_config(horizon=10, text_tokens=200, small=small)
     graphdef, params = random_params(config, seed=0)
-    policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), layout, attention)
+    policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), layout, attention, prefill_gemms)
     return policy, random_observation(config, 1)
 
 

@@ -37,8 +37,8 @@ from bench_rolling import (
 from flax import nnx
 from report import markdown_table, provenance, publish
 
-from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS, to_serving_layout
-from ravel_jax.rolling import RollingConfig, RollingPolicy, default_prefill_gemms
+from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS, to_serving_layout, use_geglu_kernel
+from ravel_jax.rolling import PREFILL_GEMMS, RollingConfig, RollingPolicy, default_prefill_gemms
 
 HERE = Path(__file__).resolve().parent
 FUNCTIONS = (
@@ -86,20 +86,23 @@ def abstract_on(device, tree, dtype=None):
     return jax.tree.map(one, tree)
 
 
-def calls_of(device, layout: str, attention: str) -> dict:
+def calls_of(device, layout: str, attention: str, prefill_gemms: str | None = None) -> dict:
     """{function: [(jitted, abstract args), ...]} for the functions in FUNCTIONS: the
     executables one call runs, in order (the chunks run the prefill's, then their steps')."""
     config = benchmark_model_config(horizon=10, text_tokens=200, small=False)
 
     def build():
         model = config.create(nnx.Rngs(0))
-        return to_serving_layout(model) if layout == "serving" else model
+        if layout == "stacked":
+            return model
+        model = to_serving_layout(model)
+        return use_geglu_kernel(model) if prefill_gemms == "cublas_geglu" else model
 
     # The model in its final layout, abstractly; "stacked" then leaves it as it is, and the
     # policy sets the attention (on its own copy, as it does for every layout).
     policy = RollingPolicy(
         nnx.eval_shape(build), RollingConfig(10, 1), "stacked", attention,
-        prefill_gemms=default_prefill_gemms(layout),
+        prefill_gemms=prefill_gemms or default_prefill_gemms(layout),
     )
     on = lambda tree, dtype=None: abstract_on(device, tree, dtype)  # noqa: E731
     params = on(policy.params, jnp.bfloat16)  # bench_rolling's random_params are bf16 throughout
@@ -159,8 +162,8 @@ def opcode_of(line: str) -> str:
 
 
 def kernel_kind(opcode: str, line: str) -> str:
-    """A launch's category: gemm, attention, conv, triton, fusion, copy, or the opcode or
-    custom-call target itself."""
+    """A launch's category: gemm, attention, conv, triton, mosaic, fusion, copy, or the opcode
+    or custom-call target itself."""
     if opcode == "custom-call":
         target = re.search(r'custom_call_target="([^"]+)"', line).group(1)
         if "cublas" in target:
@@ -171,6 +174,8 @@ def kernel_kind(opcode: str, line: str) -> str:
             return "conv"
         if "triton" in target:
             return "triton"
+        if "mosaic_gpu" in target:  # the prefill's GeGLU product (prefill_gemms "cublas_geglu")
+            return "mosaic"
         return target
     if opcode == "fusion":
         # A Triton GEMM, or a cuBLAS call that reads its weight slice in place (dynamic-slice fusion).
@@ -227,6 +232,8 @@ def main(argv=None) -> None:
     add_kernel_arguments(parser)
     parser.add_argument("--functions", default="rolling_step,rolling_step_table",
                         help=f"comma-separated, of {', '.join(FUNCTIONS)}")
+    parser.add_argument("--prefill-gemms", choices=PREFILL_GEMMS,
+                        help="how encode_context's GEMMs compile (default: the layout's)")
     parser.add_argument("--target", type=Path, default=HERE / "h100_sxm.txtpb")
     parser.add_argument("--hlo", type=Path, help="folder to write each function's optimised HLO to")
     parser.add_argument(
@@ -248,7 +255,7 @@ def main(argv=None) -> None:
     device = compile_only_device(args.target)
     if args.attention == "cudnn":
         answer_cudnn_checks_for_hopper()
-    calls = calls_of(device, args.layout, args.attention)
+    calls = calls_of(device, args.layout, args.attention, args.prefill_gemms)
     rows, dependencies, seen = {}, {}, set()
     for name in wanted:
         counts, start = collections.Counter(), time.perf_counter()

@@ -31,20 +31,22 @@
 # runtime's threads design against the interleaved one (about 270 s; part B is the full runtime
 # table). Part Y: the adaRMS modulations
 # made on the layer kernels' spare programs against a baseline tree, spare tile variants, both
-# profiles, and XLA's own overlap of independent products (bench_streams; about 200 s).
+# profiles, and XLA's own overlap of independent products (bench_streams; about 200 s). Part V:
+# the LLM's gate/up product with its GeGLU as one Mosaic GPU kernel against cuBLAS and XLA's
+# GeGLU: outputs compared, rows in turns, the profile (about 330 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X|Y
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|X|Y
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X|Y}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|X|Y}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|X|Y}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|X|Y}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -361,6 +363,22 @@ case $part in
         step profile 60 profile_rolling.py --layout serving --attention pallas_layers --steps 50 --top 14 \
             --drop-outputs --results "$out/profiles.md"
         step streams 100 bench_streams.py --results "$out/streams.md"
+        ;;
+    V)  # the LLM's gate/up product with its GeGLU as one Mosaic GPU kernel (prefill_gemms
+        # cublas_geglu; 0.85x cuBLAS and XLA's GeGLU alone on an H100) against cublas: the
+        # outputs compared, the rows in turns over two rounds, then the kernel's profile (about
+        # 330 s)
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step compare 150 compare_prefill.py --layout serving --attention pallas_layers \
+            --prefill-gemms cublas,cublas_geglu --results "$out/compare.md"
+        for round in 1 2; do
+            step cublas 110 bench_rolling.py --layout serving --attention pallas_layers --prefill-repeats 30 \
+                --rows encode_context,sync_full_10 --label "round $round" --results "$out/geglu.md"
+            step geglu 110 bench_rolling.py --layout serving --attention pallas_layers --prefill-gemms cublas_geglu \
+                --prefill-repeats 30 --rows encode_context,sync_full_10 --label "round $round" --results "$out/geglu.md"
+        done
+        step profile 80 profile_rolling.py --layout serving --attention pallas_layers --prefill-gemms cublas_geglu \
+            --function encode_context --drop-outputs --steps 10 --top 16 --results "$out/profile.md"
         ;;
     U)  # the step's dispatch (0.11 to 0.46 ms on the H100s so far): its 58 argument leaves, or
         # the 139 kernels of its CUDA graph? And how much of its P95 is the host's?

@@ -29,7 +29,7 @@ from bench_rolling import (
 from report import markdown_table, provenance, publish
 
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
-from ravel_jax.rolling import temporal_offset
+from ravel_jax.rolling import PREFILL_GEMMS, temporal_offset
 
 
 def trace_events(trace_dir: str) -> list[dict]:
@@ -123,6 +123,8 @@ def main(argv=None) -> None:
     parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
     parser.add_argument("--function", choices=["rolling_step", "encode_context"], default="rolling_step")
     parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla")
+    parser.add_argument("--prefill-gemms", choices=PREFILL_GEMMS,
+                        help="how encode_context's GEMMs compile (default: the layout's)")
     add_kernel_arguments(parser)
     parser.add_argument(
         "--drop-outputs", action="store_true",
@@ -135,7 +137,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     kernels_label = apply_kernel_arguments(args)
 
-    policy, obs = benchmark_policy(args.layout, args.attention, args.small)
+    policy, obs = benchmark_policy(args.layout, args.attention, args.small, args.prefill_gemms)
     context = jax.block_until_ready(policy.encode_context(policy.params, obs))
     delta = temporal_offset(jnp.array([3]), 10)
     state = policy.init_state(jax.random.key(0), 1)
@@ -175,11 +177,14 @@ def main(argv=None) -> None:
     trace = trace_events(trace_dir)
     events = kernel_events(trace)
     steps = args.steps
+    # The prefill's GEMMs are named where the prefill is profiled and not the default.
+    prefill = f"{policy.prefill_gemms} prefill GEMMs" if args.prefill_gemms else ""
     top = per_name(events)[: args.top]
     host_top = per_name(host_events(trace))[: args.top]
     span, gaps = kernel_gaps(events, steps) if events else (0.0, [])
     publish(
-        f"{args.function} profile, {size_label(args.small)} {setup_label(args.layout, args.attention, kernels_label)}",
+        f"{args.function} profile, {size_label(args.small)} "
+        + setup_label(args.layout, args.attention, ", ".join(filter(None, [prefill, kernels_label]))),
         f"{provenance()}; {steps} calls under jax.profiler.trace"
         + ("; each call's outputs freed before the next." if args.drop_outputs else "; each call's outputs held through the next."),
         [

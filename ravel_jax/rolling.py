@@ -41,7 +41,7 @@ import numpy as np
 from flax import nnx
 
 from ravel_jax.models.gemma import Modulation
-from ravel_jax.models.serving import set_attention, set_bias_apart, to_serving_layout
+from ravel_jax.models.serving import set_attention, set_bias_apart, to_serving_layout, use_geglu_kernel
 from ravel_jax.models.pi0 import Pi0, PrefixContext
 
 Array = jax.Array
@@ -290,15 +290,21 @@ def to_absolute(relative_dims: tuple[bool, ...] | None, actions: Array, state: A
     return actions + shift
 
 
-PREFILL_GEMMS = ("cublas", "autotuned")
+PREFILL_GEMMS = ("cublas", "autotuned", "cublas_geglu")
 # The XLA options `RollingPolicy.encode_context` is compiled with, per PREFILL_GEMMS entry.
+# "cublas_geglu" (serving layout, H100 or newer) compiles as "cublas" and runs the LLM's gate/up
+# product with its GeGLU as one Mosaic GPU kernel (`ravel_jax.models.geglu_gemm`).
 # "cublas" turns XLA's Triton GEMMs off for the prefill alone. In the serving layout, GEMMs that
 # autotuning moves from Triton to cuBLAS had their layer's slice of the stacked weights copied
 # out first (61 memcpys, 2.35 of 12.1 ms of GPU time on an H100), while GEMMs that are cuBLAS from
 # the start read the slices in place. On an H200 at 31e6ced: encode_context 10.19 ms against
 # 11.90 autotuned, while the same option made the rolling step 1.19x slower, so the step keeps
 # Triton (benchmarks/RESULTS.md). The options mean nothing to other backends.
-PREFILL_COMPILER_OPTIONS = {"cublas": {"xla_gpu_enable_triton_gemm": False}, "autotuned": None}
+PREFILL_COMPILER_OPTIONS = {
+    "cublas": {"xla_gpu_enable_triton_gemm": False},
+    "autotuned": None,
+    "cublas_geglu": {"xla_gpu_enable_triton_gemm": False},
+}
 
 
 def _traced(tree) -> bool:
@@ -488,11 +494,17 @@ class RollingPolicy:
         prefill_gemms = default_prefill_gemms(layout) if prefill_gemms is None else prefill_gemms
         if prefill_gemms not in PREFILL_GEMMS:
             raise ValueError(f"prefill_gemms must be one of {PREFILL_GEMMS}, got {prefill_gemms!r}")
-        if layout == "serving" or attention != "xla" or prefill_gemms == "cublas":
+        cublas = prefill_gemms in ("cublas", "cublas_geglu")
+        if layout == "serving" or attention != "xla" or cublas:
             model = set_attention(nnx.merge(*nnx.split(model)), attention)
-            set_bias_apart(model, prefill_gemms == "cublas")
+            set_bias_apart(model, cublas)
         if layout == "serving":
             model = to_serving_layout(model)
+        # As with the layout, a model the caller already gave the kernel keeps it.
+        if prefill_gemms == "cublas_geglu" and model.PaliGemma.llm.layers.mlp.geglu_tiling is None:
+            if not model.PaliGemma.llm.unroll:
+                raise ValueError("prefill_gemms 'cublas_geglu' reads the serving layout's gate_up: pass layout='serving'")
+            model = use_geglu_kernel(model)
         # The model's own layout, not `layout`: a model the caller already converted runs "stacked".
         if attention == "pallas_layers" and not model.PaliGemma.llm.unroll:
             raise ValueError("attention 'pallas_layers' reads the serving layout's fused weights: pass layout='serving'")

@@ -85,7 +85,7 @@ def test_plan_passes_only_flags_its_scripts_take():
     assert scripts == {
         "bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py",
         "bench_decode_attention.py", "bench_decode_gemms.py", "bench_dispatch.py", "bench_prefill_graphs.py",
-        "bench_streams.py",
+        "bench_streams.py", "compare_prefill.py",
     }
     helps = {script: run_script(script, "--help").stdout for script in scripts}
     # rolling_variants hands the flags it does not take to bench_rolling.

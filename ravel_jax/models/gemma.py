@@ -29,6 +29,7 @@ from flax import nnx
 
 from ravel_jax.config import GemmaConfig
 from ravel_jax.models.decode_attention import MASK_VALUE, decode_attention, decode_attention_qkv
+from ravel_jax.models.geglu_gemm import geglu_gemm, split_interleaved
 from ravel_jax.models.decode_gemms import (
     LAYER_TILINGS, RMS_EPS, ROPE_MAX_WAVELENGTH, Rope, matmul_residual, norm_matmul, split_counters,
 )
@@ -369,7 +370,11 @@ class FeedForward(nnx.Module):
     """GeGLU MLP: gelu_tanh(x W[0]) * (x W[1]) then `linear`; gating_einsum [2, D, F].
 
     In the serving layout (`ravel_jax.models.serving`) the two branches are one matrix
-    `gate_up` [D, 2F] ([gate | up]), read by one GEMM.
+    `gate_up` [D, 2F] ([gate | up]), read by one GEMM. With `geglu_tiling` set
+    (`serving.use_geglu_kernel`), `gate_up`'s columns are interleaved in blocks of the tiling's
+    block (`geglu_gemm.interleave_gate_up`), and a call given its layer's place in the stack
+    runs the product and GeGLU as one Mosaic GPU kernel (`geglu_gemm`); other calls split the
+    interleaved product, the same values.
     """
 
     def __init__(self, config: GemmaConfig, *, rngs: nnx.Rngs):
@@ -378,15 +383,29 @@ class FeedForward(nnx.Module):
             lecun_normal(rngs, (*stack, 2, config.width, config.mlp_dim), config.width)
         )
         self.linear = nnx.Param(lecun_normal(rngs, (*stack, config.mlp_dim, config.width), config.mlp_dim))
+        self.geglu_tiling = None
 
-    def __call__(self, x: Array) -> Array:
+    def __call__(self, x: Array, stack: tuple[Array, Array] | None = None) -> Array:
+        """x [..., D] -> [..., D]; `stack`: (the whole gate_up stack [L, D, 2F], this layer's
+        index) for the kernel, which reads the layer in place."""
+        down = self.linear[...].astype(x.dtype)
+        if stack is not None and self.geglu_tiling is not None:
+            weights, index = stack
+            rows = x.reshape(-1, x.shape[-1])
+            # The kernel's padded rows are zeros; they are dropped after the down product.
+            hidden = geglu_gemm(rows, weights.astype(x.dtype), index, tiling=self.geglu_tiling)
+            return jnp.dot(hidden, down)[: rows.shape[0]].reshape(*x.shape[:-1], -1)
         if hasattr(self, "gate_up"):
-            gate, up = jnp.split(jnp.dot(x, self.gate_up[...].astype(x.dtype)), 2, axis=-1)
+            product = jnp.dot(x, self.gate_up[...].astype(x.dtype))
+            if self.geglu_tiling is None:
+                gate, up = jnp.split(product, 2, axis=-1)
+            else:
+                gate, up = split_interleaved(product, self.geglu_tiling.block)
         else:
             w = self.gating_einsum[...].astype(x.dtype)
             gate, up = jnp.dot(x, w[0]), jnp.dot(x, w[1])
         hidden = jax.nn.gelu(gate, approximate=True) * up
-        return jnp.dot(hidden, self.linear[...].astype(x.dtype))
+        return jnp.dot(hidden, down)
 
 
 def gated_residual(x: Array, y: Array, gate: Array | None) -> Array:
@@ -409,11 +428,12 @@ class Layers(nnx.Module):
     def _part(self, name: str, i: int):
         return getattr(self, name if i == 0 else f"{name}_{i}")
 
-    def __call__(self, xs, positions, mask, modulations, cache: LayerCache | None):
+    def __call__(self, xs, positions, mask, modulations, cache: LayerCache | None, mlp_stack=None):
         """One layer (called on a slice by `scan_layers`). Returns (new xs, this layer's k, v).
 
         modulations: per expert, this layer's (pre-attention, pre-ffw) adaRMS modulation
-        (the `Modulation` layer fields sliced at the layer) or None.
+        (the `Modulation` layer fields sliced at the layer) or None. mlp_stack: expert 0's
+        (gate_up stack, layer index), for its `FeedForward` kernel, or None.
         """
         normed, gates = [], []
         for i, x in enumerate(xs):
@@ -434,7 +454,8 @@ class Layers(nnx.Module):
             x = gated_residual(x, attn_outs[i], gates[i])
             mod = modulations[i]
             y, gate = self._part("pre_ffw_norm", i)(x, None if mod is None else mod[1])
-            out.append(gated_residual(x, self._part("mlp", i)(y), gate))
+            mlp = self._part("mlp", i)
+            out.append(gated_residual(x, mlp(y, mlp_stack) if i == 0 else mlp(y), gate))
         return out, kv
 
     def cached_layer(self, index, xs, positions, mask, modulation: CachedModulation, cache: LayerCache, counters):
@@ -670,7 +691,10 @@ class Gemma(nnx.Module):
                     index, streams, positions, mask, modulation, layer_cache, counters
                 )
                 return [*streams, counters, *([next_rows] if ahead is not None else [])], kv
-            return layer(carry, positions, mask, layer_modulations, layer_cache)
+            # Expert 0's MLP kernel reads the layer in the whole stack (its slice goes unused).
+            mlp = self.layers.mlp
+            mlp_stack = None if mlp.geglu_tiling is None else (mlp.gate_up[...], index)
+            return layer(carry, positions, mask, layer_modulations, layer_cache, mlp_stack)
 
         # A NumPy constant, not an iota: XLA folds a constant's slices, and each layer's index
         # would otherwise be a kernel of its own in the unrolled layers.

@@ -29,6 +29,8 @@ from typing import Any
 import jax.numpy as jnp
 from flax import nnx
 
+from ravel_jax.models.geglu_gemm import Tiling, interleave_gate_up
+
 
 class Weight(nnx.Module):
     """A bare weight `w` and optionally a bias `b` (a fused q/k/v projection)."""
@@ -130,6 +132,21 @@ def set_bias_apart(model, apart: bool) -> Any:
     block.MultiHeadDotProductAttention_0.bias_apart = apart
     block.MlpBlock_0.Dense_0.bias_apart = apart
     block.MlpBlock_0.Dense_1.bias_apart = apart
+    return model
+
+
+def use_geglu_kernel(model, tiling: Tiling = Tiling()) -> Any:
+    """Runs the prefill expert's (expert 0's) gate/up product and GeGLU as one Mosaic GPU
+    kernel (`ravel_jax.models.geglu_gemm`; H100 or newer) in calls without a cache, in place;
+    returns the model. Needs the serving layout: interleaves that expert's `gate_up` columns
+    in blocks of `tiling.block` (once; the action expert's stay [gate | up])."""
+    mlp = model.PaliGemma.llm.layers.mlp
+    if not hasattr(mlp, "gate_up"):
+        raise ValueError("use_geglu_kernel needs the serving layout (to_serving_layout) first")
+    if mlp.geglu_tiling is not None:
+        raise ValueError(f"use_geglu_kernel: the model already runs it, with {mlp.geglu_tiling}")
+    mlp.gate_up = nnx.Param(interleave_gate_up(mlp.gate_up[...], tiling.block))
+    mlp.geglu_tiling = tiling
     return model
 
 

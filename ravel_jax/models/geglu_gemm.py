@@ -1,0 +1,196 @@
+"""The prefill's gate/up product and GeGLU as one Mosaic GPU kernel (Hopper): gelu_tanh(x Wg) *
+(x Wu), with the activation made from the accumulators before anything is written.
+
+XLA runs a prefill layer's MLP input as a cuBLAS GEMM writing the gate and up halves [T, 2F]
+(63 MB a layer at pi0.5 size) and a GeGLU kernel reading them back (0.52 ms a prefill on an
+H100, benchmarks/RESULTS.md). Here each output tile's gate and up columns are one warpgroup
+accumulator: the weight comes with its gate and up columns interleaved in blocks of `block`
+(`interleave_gate_up`), so that columns [2 j b, 2 j b + 2b) of the interleaved product are gate
+block j and then up block j, and the kernel writes only the [T, F] activations.
+
+Kernel: `programs` persistent programs (CTAs), each looping over output tiles of
+`warpgroups` x 128 rows by `block` columns, the row tiles of one column block in turn (so that
+programs running together read each weight block from HBM once). In each program a memory
+warpgroup streams x and weight tiles into shared memory through TMA, `stages` steps ahead, and
+the compute warpgroups (128 rows each) run warpgroup MMAs into float32 accumulators [128, 2b].
+The epilogue rounds gate and up to x's dtype (what the GEMM would have written), applies GeGLU
+in float32, and stores the tile through shared memory with TMA while the next tile starts.
+
+Rows: T is padded with zero rows to a multiple of the program's rows, and the output keeps
+them (zeros), so that the caller drops them after the down product instead of copying the
+activations. Numerics: the products accumulate in float32 as cuBLAS's do, rounded once to the
+weight dtype before the activation: the result matches XLA's GEMM and GeGLU to the products'
+summation order and the activation's rounding (at most one bf16 unit on an H100).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import mosaic_gpu as plgpu
+
+Array = jax.Array
+
+WARPGROUP_ROWS = 128  # rows of one compute warpgroup's accumulator
+GELU_C = 0.7978845608028654  # sqrt(2 / pi)
+
+
+class Tiling(NamedTuple):
+    """`block` output columns per program (its accumulators hold 2 * block: gate, then up),
+    `depth` of x's columns per pipeline step, `stages` steps in flight, and `warpgroups`
+    compute warpgroups of 128 rows each per program."""
+
+    block: int = 64
+    depth: int = 64
+    stages: int = 4
+    warpgroups: int = 2
+    # 0: one program per output tile; else that many, each looping over tiles (persistent):
+    # 132, an H100 SXM's or H200's SMs, was 0.85x cuBLAS and GeGLU on an H100, where one
+    # program per tile was 1.12x (benchmarks/RESULTS.md).
+    programs: int = 132
+
+
+def interleave_gate_up(gate_up: Array, block: int) -> Array:
+    """[..., D, 2F] with columns gate then up -> [..., D, 2F] with gate block j and up block j
+    side by side: columns [2 j b, 2 j b + b) are gate [j b, j b + b), the next b are up's."""
+    *lead, d, width = gate_up.shape
+    f = width // 2
+    if width % 2 or f % block:
+        raise ValueError(f"interleave_gate_up: 2F = {width} columns, F not a multiple of {block}")
+    halves = gate_up.reshape(*lead, d, 2, f // block, block)
+    return jnp.swapaxes(halves, -3, -2).reshape(*lead, d, width)
+
+
+def _swizzled(columns: int, dtype) -> tuple:
+    """Shared-memory transforms of a tile `columns` wide: 8-row tiles, the widest swizzle."""
+    swizzle = plgpu.find_swizzle(columns * jnp.dtype(dtype).itemsize * 8)
+    return (
+        plgpu.TilingTransform((8, swizzle // jnp.dtype(dtype).itemsize)),
+        plgpu.SwizzleTransform(swizzle),
+    )
+
+
+def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tiling):
+    """layer_gmem [1] int32; x_gmem [M, D]; stack_gmem [L, D, 2F], interleaved; out_gmem
+    [M, F]; out_smem [wg, 128, block]."""
+    w_gmem = stack_gmem.at[layer_gmem[0]]
+    block, depth = tiling.block, tiling.depth
+    rows = tiling.warpgroups * WARPGROUP_ROWS
+    steps = x_gmem.shape[1] // depth
+    transforms = _swizzled(depth, x_gmem.dtype)
+
+    def pipeline(step, compute):
+        return plgpu.emit_pipeline_warp_specialized(
+            step,
+            grid=(steps,),
+            memory_registers=40,
+            in_specs=[
+                plgpu.BlockSpec((rows, depth), lambda k: (0, k), transforms=transforms, memory_space=plgpu.SMEM),
+                plgpu.BlockSpec((depth, 2 * block), lambda k: (k, 0), transforms=transforms, memory_space=plgpu.SMEM),
+            ],
+            wg_axis="wg",
+            num_compute_wgs=tiling.warpgroups,
+            max_concurrent_steps=tiling.stages,
+            compute_context=compute,
+        )
+
+    def tile(m, n, allocations=None):
+        """Output rows [m R, m R + R) and columns [n b, n b + b)."""
+
+        def compute(run_pipeline):
+            wg = lax.axis_index("wg")
+
+            @functools.partial(pl.run_scoped, acc=plgpu.ACC((WARPGROUP_ROWS, 2 * block), jnp.float32))
+            def _(acc):
+                run_pipeline(acc)
+                both = acc[...].astype(x_gmem.dtype).astype(jnp.float32)
+                gate, up = both[:, :block], both[:, block:]
+                gelu = 0.5 * gate * (1.0 + jnp.tanh(GELU_C * (gate + 0.044715 * gate * gate * gate)))
+                # The last tile's store must have read out_smem before it is written again.
+                plgpu.wait_smem_to_gmem(0, wait_read_only=True)
+                out_smem[wg] = (gelu * up).astype(out_gmem.dtype)
+                plgpu.commit_smem()
+                plgpu.copy_smem_to_gmem(
+                    out_smem.at[wg],
+                    out_gmem.at[pl.ds(m * rows + wg * WARPGROUP_ROWS, WARPGROUP_ROWS), pl.ds(n * block, block)],
+                )
+
+        def step(_, x_smem, w_smem, acc):
+            wg = lax.axis_index("wg")
+            plgpu.wgmma(acc, x_smem.at[pl.ds(wg * WARPGROUP_ROWS, WARPGROUP_ROWS)], w_smem)
+            plgpu.wgmma_wait(0)
+            return acc
+
+        pipeline(step, compute)(
+            x_gmem.at[pl.ds(m * rows, rows), :],
+            w_gmem.at[:, pl.ds(n * 2 * block, 2 * block)],
+            allocations=allocations,
+        )
+
+    if not tiling.programs:
+        tile(lax.axis_index("m"), lax.axis_index("n"))
+    else:
+        ignore = lambda *_, **__: None  # noqa: E731
+        # The pipeline's buffers, allocated once for all of a program's tiles.
+        @functools.partial(
+            pl.run_scoped,
+            allocations=pipeline(ignore, ignore).get_allocations(x_gmem, stack_gmem.at[0]),
+            collective_axes="wg",
+        )
+        def _(allocations):
+            # Consecutive tiles share weight columns (rows vary fastest): programs working at
+            # the same time read each weight block from HBM once for all row tiles.
+            @plgpu.nd_loop((out_gmem.shape[1] // block, x_gmem.shape[0] // rows), collective_axes="sm")
+            def _(info):
+                n, m = info.index
+                tile(m, n, allocations)
+
+    plgpu.wait_smem_to_gmem(0, wait_read_only=True)
+
+
+def geglu_gemm(x: Array, stack: Array, layer: Array | int, *, tiling: Tiling = Tiling()) -> Array:
+    """gelu_tanh(x Wg) * (x Wu) for rows x [M, D] and layer `layer` of the interleaved stack
+    [L, D, 2F] (`interleave_gate_up` with tiling.block), read in place (a layer's slice would
+    be copied out for the kernel) -> [M', F] in the stack's dtype, M' = M rounded up to the
+    program's rows: rows past M are zeros (gelu(0) * 0), for the caller to drop after its next
+    product. Needs an H100 or newer."""
+    m, d = x.shape
+    depth, width = stack.shape[0], stack.shape[-1]
+    if stack.shape != (depth, d, width) or width % (2 * tiling.block):
+        raise ValueError(
+            f"geglu_gemm: the stack must be [L, {d}, 2F] with F a multiple of {tiling.block}; "
+            f"found {stack.shape}"
+        )
+    if d % tiling.depth:
+        raise ValueError(f"geglu_gemm: D = {d} is not a multiple of the tiling's depth {tiling.depth}")
+    tile_rows = tiling.warpgroups * WARPGROUP_ROWS
+    padded = -(-m // tile_rows) * tile_rows
+    rows = jnp.pad(x.astype(stack.dtype), ((0, padded - m), (0, 0)))
+    f = width // 2
+    return plgpu.kernel(
+        functools.partial(_kernel, tiling=tiling),
+        out_type=jax.ShapeDtypeStruct((padded, f), stack.dtype),
+        scratch_types=[
+            plgpu.SMEM(
+                (tiling.warpgroups, WARPGROUP_ROWS, tiling.block), stack.dtype,
+                transforms=_swizzled(tiling.block, stack.dtype),
+            )
+        ],
+        grid=(tiling.programs,) if tiling.programs else (padded // tile_rows, f // tiling.block),
+        grid_names=("sm",) if tiling.programs else ("m", "n"),
+        num_threads=tiling.warpgroups + 1,
+        thread_name="wg",
+        compiler_params=plgpu.CompilerParams(lowering_semantics=plgpu.LoweringSemantics.Warpgroup),
+    )(jnp.reshape(jnp.asarray(layer, jnp.int32), (1,)), rows, stack)
+
+
+def split_interleaved(product: Array, block: int) -> tuple[Array, Array]:
+    """(gate, up) [..., F] of a product [..., 2F] with an interleaved weight's columns."""
+    *lead, width = product.shape
+    blocks = product.reshape(*lead, width // (2 * block), 2, block)
+    return blocks[..., 0, :].reshape(*lead, -1), blocks[..., 1, :].reshape(*lead, -1)

@@ -1,0 +1,79 @@
+"""The prefill's GeGLU kernel's weight layout, its XLA path and its setup (the Mosaic GPU kernel
+itself needs an H100: benchmarks/compare_prefill.py compares it there)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from ravel_jax.config import fixture_config
+from ravel_jax.models.geglu_gemm import Tiling, geglu_gemm, interleave_gate_up, split_interleaved
+from ravel_jax.models.serving import to_serving_layout, use_geglu_kernel
+from ravel_jax.rolling import RollingConfig, RollingPolicy
+
+
+@pytest.fixture(scope="module")
+def model():
+    return fixture_config(offset_conditioning=True, action_horizon=10).create(nnx.Rngs(0))
+
+
+def test_interleaved_columns_are_gate_then_up_block_by_block():
+    gate_up = jnp.arange(2 * 3 * 8, dtype=jnp.float32).reshape(2, 3, 8)  # [L, D, 2F], F = 4
+    interleaved = np.asarray(interleave_gate_up(gate_up, 2))
+    g, u = np.asarray(gate_up[..., :4]), np.asarray(gate_up[..., 4:])
+    np.testing.assert_array_equal(interleaved, np.concatenate([g[..., :2], u[..., :2], g[..., 2:], u[..., 2:]], -1))
+    gate, up = split_interleaved(jnp.asarray(interleaved), 2)
+    np.testing.assert_array_equal(np.asarray(gate), g)
+    np.testing.assert_array_equal(np.asarray(up), u)
+    with pytest.raises(ValueError, match="not a multiple of 3"):
+        interleave_gate_up(gate_up, 3)
+
+
+def test_interleaved_mlp_without_the_kernel_is_the_plain_mlp_bit_for_bit(model):
+    plain = to_serving_layout(nnx.merge(*nnx.split(model)))
+    interleaved = use_geglu_kernel(nnx.merge(*nnx.split(plain)), Tiling(block=64))
+    width = plain.PaliGemma.llm.layers.mlp.gate_up.shape[1]
+    x = jax.random.normal(jax.random.key(0), (1, 7, width)).astype(jnp.bfloat16)
+    take = lambda m: nnx.merge(*nnx.split(m.PaliGemma.llm.layers.mlp))  # noqa: E731
+    first = lambda mlp: jax.tree.map(lambda a: a[1], nnx.state(mlp))  # layer 1 of the stack  # noqa: E731
+    outs = []
+    for m in (plain, interleaved):
+        mlp = take(m)
+        graphdef, _ = nnx.split(mlp)
+        outs.append(np.asarray(nnx.merge(graphdef, first(mlp))(x).astype(jnp.float32)))
+    np.testing.assert_array_equal(outs[1], outs[0])
+    # The action expert's weights stay [gate | up] for the step's kernels.
+    np.testing.assert_array_equal(
+        np.asarray(interleaved.PaliGemma.llm.layers.mlp_1.gate_up[...]), np.asarray(plain.PaliGemma.llm.layers.mlp_1.gate_up[...])
+    )
+
+
+def test_use_geglu_kernel_needs_the_serving_layout_once(model):
+    with pytest.raises(ValueError, match="serving layout"):
+        use_geglu_kernel(nnx.merge(*nnx.split(model)))
+    served = use_geglu_kernel(to_serving_layout(nnx.merge(*nnx.split(model))))
+    with pytest.raises(ValueError, match="already runs it"):
+        use_geglu_kernel(served)
+
+
+def test_policy_interleaves_the_prefill_experts_weights_for_cublas_geglu(model):
+    with pytest.raises(ValueError, match="pass layout='serving'"):
+        RollingPolicy(model, RollingConfig(10, 1), "stacked", prefill_gemms="cublas_geglu")
+    policy = RollingPolicy(model, RollingConfig(10, 1), "serving", prefill_gemms="cublas_geglu")
+    served = to_serving_layout(nnx.merge(*nnx.split(model)))
+    layers = policy.params["PaliGemma"]["llm"]["layers"]
+    expected = interleave_gate_up(served.PaliGemma.llm.layers.mlp.gate_up[...], Tiling().block)
+    np.testing.assert_array_equal(np.asarray(layers["mlp"]["gate_up"]), np.asarray(expected))
+    assert policy.merge(policy.params).PaliGemma.llm.layers.mlp.geglu_tiling == Tiling()
+    assert model.PaliGemma.llm.layers.mlp.geglu_tiling is None  # the caller's model is left alone
+
+
+def test_geglu_gemm_names_the_shapes_it_cannot_take():
+    x = jnp.zeros((5, 128), jnp.bfloat16)
+    with pytest.raises(ValueError, match=r"the stack must be \[L, 128, 2F\]"):
+        geglu_gemm(x, jnp.zeros((2, 64, 256), jnp.bfloat16), 0)
+    with pytest.raises(ValueError, match="F a multiple of 64"):
+        geglu_gemm(x, jnp.zeros((2, 128, 96), jnp.bfloat16), 0)
+    with pytest.raises(ValueError, match="depth 64"):
+        geglu_gemm(jnp.zeros((5, 96), jnp.bfloat16), jnp.zeros((2, 96, 256), jnp.bfloat16), 0)
