@@ -16,11 +16,12 @@ the compute warpgroups (128 rows each) run warpgroup MMAs into float32 accumulat
 The epilogue rounds gate and up to x's dtype (what the GEMM would have written), applies GeGLU
 in float32, and stores the tile through shared memory with TMA while the next tile starts.
 
-Rows: T is padded with zero rows to a multiple of the program's rows, and the output keeps
-them (zeros), so that the caller drops them after the down product instead of copying the
-activations. Numerics: the products accumulate in float32 as cuBLAS's do, rounded once to the
-weight dtype before the activation: the result matches XLA's GEMM and GeGLU to the products'
-summation order and the activation's rounding (at most one bf16 unit on an H100).
+Rows: the last row tile, where T is not a multiple of the program's rows, starts early (at
+T - rows) and writes the rows it shares with the tile before with the same values, so that no
+copy pads x or slices the output (a prefill shorter than one tile is padded with zero rows).
+Numerics: the products accumulate in float32 as cuBLAS's do, rounded once to the weight dtype
+before the activation: the result matches XLA's GEMM and GeGLU to the products' summation order
+and the activation's rounding (at most one bf16 unit on an H100).
 """
 
 from __future__ import annotations
@@ -100,7 +101,10 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
         )
 
     def tile(m, n, allocations=None):
-        """Output rows [m R, m R + R) and columns [n b, n b + b)."""
+        """Output rows [m R, m R + R) and columns [n b, n b + b); a last row tile that would
+        run past M starts at M - R instead, and writes the rows it shares with the tile before
+        with the same values."""
+        first = jnp.minimum(m * rows, x_gmem.shape[0] - rows)
 
         def compute(run_pipeline):
             wg = lax.axis_index("wg")
@@ -117,7 +121,7 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
                 plgpu.commit_smem()
                 plgpu.copy_smem_to_gmem(
                     out_smem.at[wg],
-                    out_gmem.at[pl.ds(m * rows + wg * WARPGROUP_ROWS, WARPGROUP_ROWS), pl.ds(n * block, block)],
+                    out_gmem.at[pl.ds(first + wg * WARPGROUP_ROWS, WARPGROUP_ROWS), pl.ds(n * block, block)],
                 )
 
         def step(_, x_smem, w_smem, acc):
@@ -127,7 +131,7 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
             return acc
 
         pipeline(step, compute)(
-            x_gmem.at[pl.ds(m * rows, rows), :],
+            x_gmem.at[pl.ds(first, rows), :],
             w_gmem.at[:, pl.ds(n * 2 * block, 2 * block)],
             allocations=allocations,
         )
@@ -145,7 +149,7 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
         def _(allocations):
             # Consecutive tiles share weight columns (rows vary fastest): programs working at
             # the same time read each weight block from HBM once for all row tiles.
-            @plgpu.nd_loop((out_gmem.shape[1] // block, x_gmem.shape[0] // rows), collective_axes="sm")
+            @plgpu.nd_loop((out_gmem.shape[1] // block, pl.cdiv(x_gmem.shape[0], rows)), collective_axes="sm")
             def _(info):
                 n, m = info.index
                 tile(m, n, allocations)
@@ -156,9 +160,7 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
 def geglu_gemm(x: Array, stack: Array, layer: Array | int, *, tiling: Tiling = Tiling()) -> Array:
     """gelu_tanh(x Wg) * (x Wu) for rows x [M, D] and layer `layer` of the interleaved stack
     [L, D, 2F] (`interleave_gate_up` with tiling.block), read in place (a layer's slice would
-    be copied out for the kernel) -> [M', F] in the stack's dtype, M' = M rounded up to the
-    program's rows: rows past M are zeros (gelu(0) * 0), for the caller to drop after its next
-    product. Needs an H100 or newer."""
+    be copied out for the kernel) -> [M, F] in the stack's dtype. Needs an H100 or newer."""
     m, d = x.shape
     depth, width = stack.shape[0], stack.shape[-1]
     if stack.shape != (depth, d, width) or width % (2 * tiling.block):
@@ -169,24 +171,25 @@ def geglu_gemm(x: Array, stack: Array, layer: Array | int, *, tiling: Tiling = T
     if d % tiling.depth:
         raise ValueError(f"geglu_gemm: D = {d} is not a multiple of the tiling's depth {tiling.depth}")
     tile_rows = tiling.warpgroups * WARPGROUP_ROWS
-    padded = -(-m // tile_rows) * tile_rows
-    rows = jnp.pad(x.astype(stack.dtype), ((0, padded - m), (0, 0)))
+    # Fewer rows than a tile: zeros make up the tile, and their activations (zeros) are dropped.
+    rows = jnp.pad(x.astype(stack.dtype), ((0, max(tile_rows - m, 0)), (0, 0)))
     f = width // 2
-    return plgpu.kernel(
+    out = plgpu.kernel(
         functools.partial(_kernel, tiling=tiling),
-        out_type=jax.ShapeDtypeStruct((padded, f), stack.dtype),
+        out_type=jax.ShapeDtypeStruct((rows.shape[0], f), stack.dtype),
         scratch_types=[
             plgpu.SMEM(
                 (tiling.warpgroups, WARPGROUP_ROWS, tiling.block), stack.dtype,
                 transforms=_swizzled(tiling.block, stack.dtype),
             )
         ],
-        grid=(tiling.programs,) if tiling.programs else (padded // tile_rows, f // tiling.block),
+        grid=(tiling.programs,) if tiling.programs else (pl.cdiv(rows.shape[0], tile_rows), f // tiling.block),
         grid_names=("sm",) if tiling.programs else ("m", "n"),
         num_threads=tiling.warpgroups + 1,
         thread_name="wg",
         compiler_params=plgpu.CompilerParams(lowering_semantics=plgpu.LoweringSemantics.Warpgroup),
     )(jnp.reshape(jnp.asarray(layer, jnp.int32), (1,)), rows, stack)
+    return out[:m]
 
 
 def split_interleaved(product: Array, block: int) -> tuple[Array, Array]:

@@ -392,9 +392,8 @@ class FeedForward(nnx.Module):
         if stack is not None and self.geglu_tiling is not None:
             weights, index = stack
             rows = x.reshape(-1, x.shape[-1])
-            # The kernel's padded rows are zeros; they are dropped after the down product.
             hidden = geglu_gemm(rows, weights.astype(x.dtype), index, tiling=self.geglu_tiling)
-            return jnp.dot(hidden, down)[: rows.shape[0]].reshape(*x.shape[:-1], -1)
+            return jnp.dot(hidden, down).reshape(*x.shape[:-1], -1)
         if hasattr(self, "gate_up"):
             product = jnp.dot(x, self.gate_up[...].astype(x.dtype))
             if self.geglu_tiling is None:
