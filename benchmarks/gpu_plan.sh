@@ -369,7 +369,7 @@ case $part in
         # outputs compared, the rows in turns over two rounds, then the kernel's profile (about
         # 330 s)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step compare 150 compare_prefill.py --layout serving --attention pallas_layers \
+        step compare 200 compare_prefill.py --layout serving --attention pallas_layers \
             --prefill-gemms cublas,cublas_geglu --results "$out/compare.md"
         for round in 1 2; do
             step cublas 110 bench_rolling.py --layout serving --attention pallas_layers --prefill-repeats 30 \
