@@ -297,7 +297,7 @@ def test_params_of_another_structure_are_refused(models):
 
 def test_prefill_gemms_is_checked_and_defaults_by_layout(models):
     base, _ = models
-    with pytest.raises(ValueError, match=r"prefill_gemms must be one of \('cublas', 'autotuned'\), got 'triton'"):
+    with pytest.raises(ValueError, match=r"prefill_gemms must be one of \('cublas', 'autotuned', 'cublas_geglu'\), got 'triton'"):
         RollingPolicy(base, RollingConfig(num_slots=10), prefill_gemms="triton")
     assert (default_prefill_gemms("serving"), default_prefill_gemms("stacked")) == ("cublas", "autotuned")
     assert RollingPolicy(base, RollingConfig(num_slots=10)).prefill_gemms == "autotuned"
