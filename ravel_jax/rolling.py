@@ -408,6 +408,16 @@ class LeftOutParam(jax.ShapeDtypeStruct):
         )
 
 
+def _check_hopper(what: str) -> None:
+    """Raises where the default device is an NVIDIA GPU older than Hopper (compute capability
+    9.0), which the Mosaic GPU kernels need; other backends (a compile-only target, the CPU)
+    are left to the compiler."""
+    device = jax.devices()[0]
+    capability = getattr(device, "compute_capability", None)
+    if device.platform == "gpu" and capability is not None and float(capability) < 9.0:
+        raise ValueError(f"{what} needs an H100 or newer (compute capability 9.0); {device.device_kind} has {capability}")
+
+
 def default_prefill_gemms(layout: str) -> str:
     """The serving layout's prefill takes "cublas", measured faster; the stacked layout keeps
     XLA's own choice ("autotuned"), openpi's compilation."""
@@ -504,6 +514,7 @@ class RollingPolicy:
         if prefill_gemms == "cublas_geglu" and model.PaliGemma.llm.layers.mlp.geglu_tiling is None:
             if not model.PaliGemma.llm.unroll:
                 raise ValueError("prefill_gemms 'cublas_geglu' reads the serving layout's gate_up: pass layout='serving'")
+            _check_hopper("prefill_gemms 'cublas_geglu'")
             model = use_geglu_kernel(model)
         # The model's own layout, not `layout`: a model the caller already converted runs "stacked".
         if attention == "pallas_layers" and not model.PaliGemma.llm.unroll:

@@ -77,3 +77,12 @@ def test_geglu_gemm_names_the_shapes_it_cannot_take():
         geglu_gemm(x, jnp.zeros((2, 128, 96), jnp.bfloat16), 0)
     with pytest.raises(ValueError, match="depth 64"):
         geglu_gemm(jnp.zeros((5, 96), jnp.bfloat16), jnp.zeros((2, 96, 256), jnp.bfloat16), 0)
+
+
+def test_cublas_geglu_names_a_gpu_older_than_hopper(model, monkeypatch):
+    class A100:
+        platform, device_kind, compute_capability = "gpu", "NVIDIA A100-SXM4-80GB", "8.0"
+
+    monkeypatch.setattr(jax, "devices", lambda *_: [A100()])
+    with pytest.raises(ValueError, match=r"needs an H100 or newer \(compute capability 9.0\); NVIDIA A100-SXM4-80GB has 8.0"):
+        RollingPolicy(model, RollingConfig(10, 1), "serving", prefill_gemms="cublas_geglu")
