@@ -498,7 +498,10 @@ class RollingPolicy:
         `ravel_jax.models.serving.set_attention`). The caller's `model` is left as
         it is.
         `prefill_gemms`: how the prefill executable's matrix products are compiled on a GPU,
-        one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout)`."""
+        one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout)`. "cublas_geglu"
+        (serving layout, H100 or newer) also runs the LLM's gate/up product with its GeGLU as
+        one Mosaic GPU kernel, which interleaves that expert's gate_up columns in the policy's
+        params (`ravel_jax.models.serving.use_geglu_kernel`)."""
         if layout not in ("serving", "stacked"):
             raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
         prefill_gemms = default_prefill_gemms(layout) if prefill_gemms is None else prefill_gemms
