@@ -291,3 +291,21 @@ def test_bench_streams_times_every_variant_and_the_chained_ones_agree(tmp_path):
     alone = {row["output sum"] for label, row in rows.items() if label.startswith("chain alone")}
     assert len(chained) == 1 and len(alone) == 1 and chained != alone
     assert all(0 < float(row["median ms"]) <= float(row["P95 ms"]) for row in table)
+
+
+def test_compare_prefill_reports_both_outputs_and_rejects_one_option(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    # On the CPU both options compile alike (the bias barrier changes no value): no difference.
+    run_script(
+        "compare_prefill.py", "--small", "--layout", "serving", "--prefill-gemms", "cublas,autotuned",
+        "--results", str(results),
+    )
+    (table,) = tables(results.read_text())
+    assert [row["output"] for row in table] == ["KV cache", "first step's actions"]
+    assert all(float(row["largest value"]) > 0 and float(row["largest difference"]) == 0 for row in table)
+    proc = subprocess.run(
+        [sys.executable, str(BENCHMARKS / "compare_prefill.py"), "--small", "--prefill-gemms", "cublas"],
+        capture_output=True, text=True, cwd=BENCHMARKS, timeout=300,
+        env=dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=f"{REPO}{os.pathsep}{BENCHMARKS}"),
+    )
+    assert proc.returncode != 0 and "give two of" in proc.stderr
