@@ -177,7 +177,7 @@ def main(argv=None) -> None:
     trace = trace_events(trace_dir)
     events = kernel_events(trace)
     steps = args.steps
-    # The prefill's GEMMs are named where the prefill is profiled and not the default.
+    # The prefill's GEMMs are named when --prefill-gemms chose them; the layout's default is not.
     prefill = f"{policy.prefill_gemms} prefill GEMMs" if args.prefill_gemms else ""
     top = per_name(events)[: args.top]
     host_top = per_name(host_events(trace))[: args.top]

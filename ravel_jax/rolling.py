@@ -300,11 +300,8 @@ PREFILL_GEMMS = ("cublas", "autotuned", "cublas_geglu")
 # the start read the slices in place. On an H200 at 31e6ced: encode_context 10.19 ms against
 # 11.90 autotuned, while the same option made the rolling step 1.19x slower, so the step keeps
 # Triton (benchmarks/RESULTS.md). The options mean nothing to other backends.
-PREFILL_COMPILER_OPTIONS = {
-    "cublas": {"xla_gpu_enable_triton_gemm": False},
-    "autotuned": None,
-    "cublas_geglu": {"xla_gpu_enable_triton_gemm": False},
-}
+_CUBLAS_OPTIONS = {"xla_gpu_enable_triton_gemm": False}
+PREFILL_COMPILER_OPTIONS = {"cublas": _CUBLAS_OPTIONS, "autotuned": None, "cublas_geglu": _CUBLAS_OPTIONS}
 
 
 def _traced(tree) -> bool:
