@@ -90,6 +90,7 @@ def calls_of(device, layout: str, attention: str, prefill_gemms: str | None = No
     """{function: [(jitted, abstract args), ...]} for the functions in FUNCTIONS: the
     executables one call runs, in order (the chunks run the prefill's, then their steps')."""
     config = benchmark_model_config(horizon=10, text_tokens=200, small=False)
+    prefill_gemms = prefill_gemms or default_prefill_gemms(layout, config.vlm, device)
 
     def build():
         model = config.create(nnx.Rngs(0))
@@ -102,7 +103,7 @@ def calls_of(device, layout: str, attention: str, prefill_gemms: str | None = No
     # policy sets the attention (on its own copy, as it does for every layout).
     policy = RollingPolicy(
         nnx.eval_shape(build), RollingConfig(10, 1), "stacked", attention,
-        prefill_gemms=prefill_gemms or default_prefill_gemms(layout),
+        prefill_gemms=prefill_gemms,
     )
     on = lambda tree, dtype=None: abstract_on(device, tree, dtype)  # noqa: E731
     params = on(policy.params, jnp.bfloat16)  # bench_rolling's random_params are bf16 throughout
@@ -233,7 +234,7 @@ def main(argv=None) -> None:
     parser.add_argument("--functions", default="rolling_step,rolling_step_table",
                         help=f"comma-separated, of {', '.join(FUNCTIONS)}")
     parser.add_argument("--prefill-gemms", choices=PREFILL_GEMMS,
-                        help="how encode_context's GEMMs compile (default: the layout's)")
+                        help="how encode_context's GEMMs compile (default: default_prefill_gemms for the layout and target)")
     parser.add_argument("--target", type=Path, default=HERE / "h100_sxm.txtpb")
     parser.add_argument("--hlo", type=Path, help="folder to write each function's optimised HLO to")
     parser.add_argument(

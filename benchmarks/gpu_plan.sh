@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The GPU benchmarks of the open issues, in priority order, for one device lease of at most
 # 600 s per command. Issue 3 (the only open issue): part A is its latency table with the
-# prefill's GEMMs on cuBLAS (the default since 31e6ced's H200 run: encode_context 10.19 against
-# 11.90 ms), the autotuned prefill as the baseline in the same run, the prefill's two parts under
+# prefill's default GEMMs (cuBLAS since 31e6ced's H200 run: encode_context 10.19 against 11.90
+# ms; with the GeGLU kernel on Hopper since part V), the autotuned prefill as the baseline in the
+# same run, the prefill's two parts under
 # both GEMM backends, and the step with 1,024 keys (the rolling step's key count, 978, makes XLA
 # pad the probabilities and v per layer on the compile-only H100; 1,024 does not). Part E, for
 # a warm machine after A: the step under exhaustive Triton tiling search, and the profile of the
@@ -372,8 +373,8 @@ case $part in
         step compare 200 compare_prefill.py --layout serving --attention pallas_layers \
             --prefill-gemms cublas,cublas_geglu --results "$out/compare.md"
         for round in 1 2; do
-            step cublas 110 bench_rolling.py --layout serving --attention pallas_layers --prefill-repeats 30 \
-                --rows encode_context,sync_full_10 --label "round $round" --results "$out/geglu.md"
+            step cublas 110 bench_rolling.py --layout serving --attention pallas_layers --prefill-gemms cublas \
+                --prefill-repeats 30 --rows encode_context,sync_full_10 --label "round $round" --results "$out/geglu.md"
             step geglu 110 bench_rolling.py --layout serving --attention pallas_layers --prefill-gemms cublas_geglu \
                 --prefill-repeats 30 --rows encode_context,sync_full_10 --label "round $round" --results "$out/geglu.md"
         done

@@ -40,6 +40,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from ravel_jax.config import GemmaConfig
+from ravel_jax.models.geglu_gemm import Tiling
 from ravel_jax.models.gemma import Modulation
 from ravel_jax.models.serving import set_attention, set_bias_apart, to_serving_layout, use_geglu_kernel
 from ravel_jax.models.pi0 import Pi0, PrefixContext
@@ -405,20 +407,36 @@ class LeftOutParam(jax.ShapeDtypeStruct):
         )
 
 
+def _compute_capability(device) -> float | None:
+    """An NVIDIA GPU's compute capability (a compile-only target's too), None for other devices."""
+    capability = getattr(device, "compute_capability", None)
+    return float(capability) if device.platform == "gpu" and capability is not None else None
+
+
 def _check_hopper(what: str) -> None:
     """Raises where the default device is an NVIDIA GPU older than Hopper (compute capability
     9.0), which the Mosaic GPU kernels need; other backends (a compile-only target, the CPU)
     are left to the compiler."""
     device = jax.devices()[0]
-    capability = getattr(device, "compute_capability", None)
-    if device.platform == "gpu" and capability is not None and float(capability) < 9.0:
+    capability = _compute_capability(device)
+    if capability is not None and capability < 9.0:
         raise ValueError(f"{what} needs an H100 or newer (compute capability 9.0); {device.device_kind} has {capability}")
 
 
-def default_prefill_gemms(layout: str) -> str:
-    """The serving layout's prefill takes "cublas", measured faster; the stacked layout keeps
-    XLA's own choice ("autotuned"), openpi's compilation."""
-    return "cublas" if layout == "serving" else "autotuned"
+def default_prefill_gemms(layout: str, vlm: GemmaConfig, device=None) -> str:
+    """The prefill's GEMMs of a policy not told (`RollingPolicy(prefill_gemms=None)`). The
+    stacked layout keeps XLA's own choice, "autotuned" (openpi's compilation). The serving
+    layout takes "cublas_geglu" on an NVIDIA GPU of compute capability 9.0 or more (`device`,
+    default jax.devices()[0]) where the VLM's width and mlp_dim fit the GeGLU kernel's tiling,
+    and "cublas" elsewhere (the CPU, older GPUs, other widths). On one H100, in turns
+    (benchmarks/RESULTS.md, part V): encode_context 9.75 and 10.00 ms against cublas's 10.73
+    and 10.67."""
+    if layout != "serving":
+        return "autotuned"
+    capability = _compute_capability(jax.devices()[0] if device is None else device)
+    tiling = Tiling()
+    fits = vlm.width % tiling.depth == 0 and vlm.mlp_dim % tiling.block == 0
+    return "cublas_geglu" if fits and capability is not None and capability >= 9.0 else "cublas"
 
 
 class RollingPolicy:
@@ -495,13 +513,15 @@ class RollingPolicy:
         `ravel_jax.models.serving.set_attention`). The caller's `model` is left as
         it is.
         `prefill_gemms`: how the prefill executable's matrix products are compiled on a GPU,
-        one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout)`. "cublas_geglu"
-        (serving layout, H100 or newer) also runs the LLM's gate/up product with its GeGLU as
-        one Mosaic GPU kernel, which interleaves that expert's gate_up columns in the policy's
-        params (`ravel_jax.models.serving.use_geglu_kernel`)."""
+        one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout, model.config.vlm)`
+        ("cublas_geglu" in the serving layout on an H100 or newer). "cublas_geglu" also runs
+        the LLM's gate/up product with its GeGLU as one Mosaic GPU kernel, which interleaves
+        that expert's gate_up columns in the policy's params
+        (`ravel_jax.models.serving.use_geglu_kernel`)."""
         if layout not in ("serving", "stacked"):
             raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
-        prefill_gemms = default_prefill_gemms(layout) if prefill_gemms is None else prefill_gemms
+        if prefill_gemms is None:
+            prefill_gemms = default_prefill_gemms(layout, model.config.vlm)
         if prefill_gemms not in PREFILL_GEMMS:
             raise ValueError(f"prefill_gemms must be one of {PREFILL_GEMMS}, got {prefill_gemms!r}")
         cublas = prefill_gemms in ("cublas", "cublas_geglu")

@@ -2,13 +2,15 @@
 itself needs an H100: benchmarks/compare_prefill.py compares it there)."""
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
 
-from ravel_jax.config import fixture_config
+from ravel_jax.config import GemmaConfig, fixture_config
 from ravel_jax.models.geglu_gemm import Tiling, geglu_gemm, interleave_gate_up, split_interleaved
+from ravel_jax.models.gemma import FeedForward
 from ravel_jax.models.serving import to_serving_layout, use_geglu_kernel
 from ravel_jax.rolling import RollingConfig, RollingPolicy
 
@@ -86,3 +88,30 @@ def test_cublas_geglu_names_a_gpu_older_than_hopper(model, monkeypatch):
     monkeypatch.setattr(jax, "devices", lambda *_: [A100()])
     with pytest.raises(ValueError, match=r"needs an H100 or newer \(compute capability 9.0\); NVIDIA A100-SXM4-80GB has 8.0"):
         RollingPolicy(model, RollingConfig(10, 1), "serving", prefill_gemms="cublas_geglu")
+
+
+def _converted_shapes(jaxpr) -> list:
+    """The input shapes of every dtype conversion in a closed jaxpr, sub-jaxprs included."""
+    shapes = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "convert_element_type":
+            shapes.append(eqn.invars[0].aval.shape)
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            shapes += _converted_shapes(sub)
+    return shapes
+
+
+def test_kernel_path_converts_one_layer_of_a_float32_stack_not_the_whole_stack():
+    """A float32 gate_up stack under bfloat16 activations: the kernel gets that layer alone in
+    bfloat16, as the plain path converts one layer's slice, not a second copy of the stack."""
+    config = GemmaConfig(width=128, depth=3, mlp_dim=128, num_heads=2, num_kv_heads=1, head_dim=64)
+    mlp = FeedForward(config, rngs=nnx.Rngs(0))
+    mlp.linear = nnx.Param(mlp.linear[1])
+    mlp.geglu_tiling = Tiling()
+    stack = jnp.zeros((3, 128, 256), jnp.float32)
+    x = jnp.zeros((1, 5, 128), jnp.bfloat16)
+    shapes = _converted_shapes(jax.make_jaxpr(lambda x, stack: mlp(x, (stack, 1)))(x, stack).jaxpr)
+    assert (1, 128, 256) in shapes or (128, 256) in shapes
+    assert (3, 128, 256) not in shapes
+    bf16 = _converted_shapes(jax.make_jaxpr(lambda x, stack: mlp(x, (stack, 1)))(x, stack.astype(jnp.bfloat16)).jaxpr)
+    assert (128, 256) not in bf16 and (1, 128, 256) not in bf16 and (3, 128, 256) not in bf16

@@ -2,6 +2,7 @@
 
 import dataclasses
 import types
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +11,7 @@ import pytest
 from flax import nnx
 
 from ravel_jax import flow
-from ravel_jax.config import fixture_config
+from ravel_jax.config import GEMMA_VARIANTS, fixture_config
 from ravel_jax.models.pi0 import PrefixContext
 from ravel_jax.observation import Observation
 from ravel_jax.rolling import (
@@ -295,12 +296,25 @@ def test_params_of_another_structure_are_refused(models):
         policy.full_denoise_chunk(params, random_observation(base.config, 0), None)
 
 
-def test_prefill_gemms_is_checked_and_defaults_by_layout(models):
+class _FakeGpu(NamedTuple):
+    device_kind: str
+    compute_capability: str
+    platform: str = "gpu"
+
+
+def test_prefill_gemms_is_checked_and_defaults_by_layout_card_and_widths(models):
     base, _ = models
     with pytest.raises(ValueError, match=r"prefill_gemms must be one of \('cublas', 'autotuned', 'cublas_geglu'\), got 'triton'"):
         RollingPolicy(base, RollingConfig(num_slots=10), prefill_gemms="triton")
-    assert (default_prefill_gemms("serving"), default_prefill_gemms("stacked")) == ("cublas", "autotuned")
+    vlm = GEMMA_VARIANTS["gemma_2b"]
+    h100, a100 = _FakeGpu("NVIDIA H100 80GB HBM3", "9.0"), _FakeGpu("NVIDIA A100-SXM4-80GB", "8.0")
+    cpu = jax.devices("cpu")[0]
+    assert [default_prefill_gemms("serving", vlm, d) for d in (h100, a100, cpu)] == ["cublas_geglu", "cublas", "cublas"]
+    assert default_prefill_gemms("stacked", vlm, h100) == "autotuned"
+    # A width the kernel's tiling does not divide keeps cuBLAS's GEMM and XLA's GeGLU.
+    assert default_prefill_gemms("serving", dataclasses.replace(vlm, mlp_dim=16400), h100) == "cublas"
     assert RollingPolicy(base, RollingConfig(num_slots=10)).prefill_gemms == "autotuned"
+    assert RollingPolicy(base, RollingConfig(num_slots=10), "serving").prefill_gemms == "cublas"  # on the CPU
 
 
 def test_prefill_with_compiler_options_inlines_into_an_enclosing_jit(models):

@@ -391,8 +391,10 @@ class FeedForward(nnx.Module):
         down = self.linear[...].astype(x.dtype)
         if stack is not None and self.geglu_tiling is not None:
             weights, index = stack
+            if weights.dtype != x.dtype:  # the whole stack converted would be a second copy of it
+                weights, index = weights[index][None].astype(x.dtype), 0
             rows = x.reshape(-1, x.shape[-1])
-            hidden = geglu_gemm(rows, weights.astype(x.dtype), index, tiling=self.geglu_tiling)
+            hidden = geglu_gemm(rows, weights, index, tiling=self.geglu_tiling)
             return jnp.dot(hidden, down).reshape(*x.shape[:-1], -1)
         if hasattr(self, "gate_up"):
             product = jnp.dot(x, self.gate_up[...].astype(x.dtype))
