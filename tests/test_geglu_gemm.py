@@ -1,5 +1,6 @@
-"""The prefill's GeGLU kernel's weight layout, its XLA path and its setup (the Mosaic GPU kernel
-itself needs an H100: benchmarks/compare_prefill.py compares it there)."""
+"""The prefill's GeGLU kernel: its weight layout, its XLA path, its setup, and the kernel itself
+run in Pallas's GPU interpret mode on the CPU (benchmarks/compare_prefill.py compares the
+compiled kernel on an H100)."""
 
 import jax
 import jax.extend
@@ -7,6 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
+from jax.experimental.pallas import mosaic_gpu as plgpu
+from test_rolling import random_observation
 
 from ravel_jax.config import GemmaConfig, fixture_config
 from ravel_jax.models.geglu_gemm import Tiling, geglu_gemm, interleave_gate_up, split_interleaved
@@ -115,3 +118,88 @@ def test_kernel_path_converts_one_layer_of_a_float32_stack_not_the_whole_stack()
     assert (3, 128, 256) not in shapes
     bf16 = _converted_shapes(jax.make_jaxpr(lambda x, stack: mlp(x, (stack, 1)))(x, stack.astype(jnp.bfloat16)).jaxpr)
     assert (128, 256) not in bf16 and (1, 128, 256) not in bf16 and (3, 128, 256) not in bf16
+
+
+def _interpreted():
+    """Pallas's GPU interpret mode: Mosaic GPU kernels run on the CPU, threads, shared memory
+    and barriers simulated."""
+    return plgpu.force_gpu_interpret_mode(plgpu.InterpretGPUParams())
+
+
+def _bf16_unit(values: np.ndarray) -> np.ndarray:
+    """One unit in the last place of bfloat16 (8 significant bits) at each |value|."""
+    _, exponent = np.frexp(np.abs(values))
+    return np.ldexp(1.0, exponent - 8)
+
+
+@pytest.mark.parametrize(
+    "rows, tiling",
+    [
+        (300, Tiling(programs=3)),  # persistent programs; the last row tile starts at 300 - 256
+        (300, Tiling(programs=0)),  # one program per tile
+        (100, Tiling(programs=2)),  # fewer rows than a tile: padded with zero rows
+    ],
+)
+def test_kernel_is_the_gemm_and_geglu_within_one_bf16_unit(rows, tiling):
+    """The kernel against XLA's product rounded to bf16 and GeGLU in float32, for layer 1 of a
+    two-layer stack read in place: equal but where the products' summation order flips the
+    rounding of a gate or up value, and there by at most that flip carried through GeGLU (the
+    GELU's slope is at most 1.13) plus the output's own rounding."""
+    kx, kw = jax.random.split(jax.random.key(0))
+    x = jax.random.normal(kx, (rows, 128)).astype(jnp.bfloat16)
+    gate_up = (0.1 * jax.random.normal(kw, (2, 128, 256))).astype(jnp.bfloat16)  # F = 2 blocks of 64
+    with _interpreted():
+        out = np.asarray(geglu_gemm(x, interleave_gate_up(gate_up, tiling.block), 1, tiling=tiling).astype(jnp.float32))
+    product = jnp.dot(x, gate_up[1], preferred_element_type=jnp.float32).astype(jnp.bfloat16).astype(jnp.float32)
+    gate, up = jnp.split(product, 2, axis=-1)
+    expected = np.asarray((jax.nn.gelu(gate, approximate=True) * up).astype(jnp.bfloat16).astype(jnp.float32))
+    assert out.shape == (rows, 128)
+    gate, up = np.asarray(gate), np.asarray(up)
+    gelu = np.asarray(jax.nn.gelu(gate, approximate=True))
+    flip = 1.13 * _bf16_unit(gate) * np.abs(up) + np.abs(gelu) * _bf16_unit(up)
+    difference = np.abs(out - expected)
+    assert np.all(difference <= flip + _bf16_unit(np.maximum(np.abs(out), np.abs(expected))))
+    assert np.mean(difference == 0) > 0.99
+
+
+def test_kernel_path_gives_a_float32_stack_the_bfloat16_stacks_values():
+    """A float32 stack's layer, converted alone for the kernel, gives what the bfloat16 stack
+    gives, bit for bit."""
+    config = GemmaConfig(width=128, depth=3, mlp_dim=128, num_heads=2, num_kv_heads=1, head_dim=64)
+    mlp = FeedForward(config, rngs=nnx.Rngs(0))
+    mlp.linear = nnx.Param(mlp.linear[1].astype(jnp.bfloat16))
+    mlp.geglu_tiling = Tiling(programs=2)
+    stack = (0.1 * jax.random.normal(jax.random.key(1), (3, 128, 256))).astype(jnp.bfloat16)
+    x = jax.random.normal(jax.random.key(2), (1, 5, 128)).astype(jnp.bfloat16)
+    with _interpreted():
+        from_f32 = mlp(x, (stack.astype(jnp.float32), 1))
+        from_bf16 = mlp(x, (stack, 1))
+    np.testing.assert_array_equal(np.asarray(from_f32.astype(jnp.float32)), np.asarray(from_bf16.astype(jnp.float32)))
+
+
+def test_cublas_geglu_prefill_is_cublas_within_bf16_drift(model):
+    """The fixture's prefill in bfloat16 with the kernel (interpreted; each layer read in the
+    stack in place) against the same prefill without it:
+    the masks equal, layer 0's keys and values (before any MLP) bit for bit, and the layers
+    after it within the bf16 drift that the MLP's rounding starts (on this fixture at most 3
+    units at the cache's largest values, 0.6% of its mean; on an H100 at pi0.5 size, 0.098 in
+    values up to 4.7)."""
+    graphdef, state = nnx.split(model)
+    model = nnx.merge(graphdef, jax.tree.map(lambda a: a.astype(jnp.bfloat16), state))  # as served
+    config = RollingConfig(10, 1)
+    plain = RollingPolicy(model, config, "serving", prefill_gemms="cublas")
+    served = use_geglu_kernel(to_serving_layout(nnx.merge(*nnx.split(model))), Tiling(programs=2))
+    kernel = RollingPolicy(served, config, "stacked", prefill_gemms="cublas_geglu")
+    obs = random_observation(model.config, 3)
+    expected = plain.encode_context(plain.params, obs)
+    with _interpreted():
+        context = jax.block_until_ready(kernel.encode_context(kernel.params, obs))
+    assert jax.tree.structure(context) == jax.tree.structure(expected)
+    (cache, mask), (expected_cache, expected_mask) = (jax.tree.leaves(c) for c in (context, expected))
+    np.testing.assert_array_equal(np.asarray(mask), np.asarray(expected_mask))
+    cache, expected_cache = (np.asarray(c.astype(jnp.float32)) for c in (cache, expected_cache))
+    assert cache.shape[0] == model.config.vlm.depth  # [layers, ...]
+    np.testing.assert_array_equal(cache[0], expected_cache[0])
+    difference = np.abs(cache - expected_cache)
+    assert difference.max() <= 4 * _bf16_unit(np.abs(expected_cache).max())
+    assert difference.mean() < 0.01 * np.abs(expected_cache).mean()
