@@ -129,7 +129,8 @@ def policy_server(
     openpi's numerics; "cudnn": fused kernels, GPU only), see `RollingPolicy`; `balance` how
     the pieces are cut ("flops", or "measured" on this device, `RuntimeKernels`); `modulation`
     where a step's adaRMS modulations come from ("dense" weights, or a precomputed "table",
-    pi0.5 only, `RuntimeKernels`). The metadata frame names the mode and its settings.
+    pi0.5 only, `RuntimeKernels`). The metadata frame names the mode and its settings,
+    among them `prefill_gemms`, the prefill's GEMMs that `RollingPolicy` took for this device.
     """
     config = policy.model.config
     metadata = {
@@ -182,6 +183,7 @@ def policy_server(
             relative_dims=None if policy.relative_dims is None else list(policy.relative_dims),
             layout=layout,
             attention=attention,
+            prefill_gemms=kernels.policy.prefill_gemms,
             design=runtime_config.design,
             control_hz=runtime_config.control_hz,
             delta0=runtime_config.delta0,
