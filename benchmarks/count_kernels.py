@@ -37,6 +37,7 @@ from bench_rolling import (
 from flax import nnx
 from report import markdown_table, provenance, publish
 
+from ravel_jax.models.geglu_gemm import tiling_for
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS, to_serving_layout, use_geglu_kernel
 from ravel_jax.rolling import PREFILL_GEMMS, RollingConfig, RollingPolicy, default_prefill_gemms
 
@@ -97,7 +98,7 @@ def calls_of(device, layout: str, attention: str, prefill_gemms: str | None = No
         if layout == "stacked":
             return model
         model = to_serving_layout(model)
-        return use_geglu_kernel(model) if prefill_gemms == "cublas_geglu" else model
+        return use_geglu_kernel(model, tiling_for(device)) if prefill_gemms == "cublas_geglu" else model
 
     # The model in its final layout, abstractly; "stacked" then leaves it as it is, and the
     # policy sets the attention (on its own copy, as it does for every layout).

@@ -41,7 +41,7 @@ import numpy as np
 from flax import nnx
 
 from ravel_jax.config import GemmaConfig
-from ravel_jax.models.geglu_gemm import Tiling
+from ravel_jax.models.geglu_gemm import Tiling, tiling_for
 from ravel_jax.models.gemma import Modulation
 from ravel_jax.models.serving import set_attention, set_bias_apart, to_serving_layout, use_geglu_kernel
 from ravel_jax.models.pi0 import Pi0, PrefixContext
@@ -535,7 +535,7 @@ class RollingPolicy:
             if not model.PaliGemma.llm.unroll:
                 raise ValueError("prefill_gemms 'cublas_geglu' reads the serving layout's gate_up: pass layout='serving'")
             _check_hopper("prefill_gemms 'cublas_geglu'")
-            model = use_geglu_kernel(model)
+            model = use_geglu_kernel(model, tiling_for(jax.devices()[0]))
         # The model's own layout, not `layout`: a model the caller already converted runs "stacked".
         if attention == "pallas_layers" and not model.PaliGemma.llm.unroll:
             raise ValueError("attention 'pallas_layers' reads the serving layout's fused weights: pass layout='serving'")

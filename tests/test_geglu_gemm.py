@@ -12,7 +12,7 @@ from jax.experimental.pallas import mosaic_gpu as plgpu
 from test_rolling import random_observation
 
 from ravel_jax.config import GemmaConfig, fixture_config
-from ravel_jax.models.geglu_gemm import Tiling, geglu_gemm, interleave_gate_up, split_interleaved
+from ravel_jax.models.geglu_gemm import Tiling, geglu_gemm, interleave_gate_up, split_interleaved, tiling_for
 from ravel_jax.models.gemma import FeedForward
 from ravel_jax.models.serving import to_serving_layout, use_geglu_kernel
 from ravel_jax.rolling import RollingConfig, RollingPolicy
@@ -82,6 +82,17 @@ def test_geglu_gemm_names_the_shapes_it_cannot_take():
         geglu_gemm(x, jnp.zeros((2, 128, 96), jnp.bfloat16), 0)
     with pytest.raises(ValueError, match="depth 64"):
         geglu_gemm(jnp.zeros((5, 96), jnp.bfloat16), jnp.zeros((2, 96, 256), jnp.bfloat16), 0)
+
+
+def test_policy_runs_one_persistent_program_per_sm_of_its_gpu(model, monkeypatch):
+    class H100Pcie:
+        platform, device_kind, compute_capability, core_count = "gpu", "NVIDIA H100 PCIe", "9.0", 114
+
+    assert tiling_for(H100Pcie()) == Tiling(programs=114)
+    assert tiling_for(jax.devices("cpu")[0]) == Tiling()  # no SM count: the default's 132
+    monkeypatch.setattr(jax, "devices", lambda *_: [H100Pcie()])
+    policy = RollingPolicy(model, RollingConfig(10, 1), "serving", prefill_gemms="cublas_geglu")
+    assert policy.merge(policy.params).PaliGemma.llm.layers.mlp.geglu_tiling == Tiling(programs=114)
 
 
 def test_cublas_geglu_names_a_gpu_older_than_hopper(model, monkeypatch):

@@ -52,8 +52,18 @@ class Tiling(NamedTuple):
     warpgroups: int = 2
     # 0: one program per output tile; else that many, each looping over tiles (persistent):
     # 132, an H100 SXM's or H200's SMs, was 0.85x cuBLAS and GeGLU on an H100, where one
-    # program per tile was 1.12x (benchmarks/RESULTS.md).
+    # program per tile was 1.12x (benchmarks/RESULTS.md). `tiling_for` sets the device's count.
     programs: int = 132
+
+
+def tiling_for(device) -> Tiling:
+    """Tiling() with one persistent program per SM of `device` (`core_count`: 132 on an H100
+    SXM or H200, 114 on an H100 PCIe, 78 on an H20). With more programs than SMs the extra ones
+    would start only as others finish and then run their share of tiles alone, about twice the
+    kernel's time. A device that reports no SM count (the CPU, where the kernel runs only
+    interpreted) gets Tiling()'s."""
+    count = getattr(device, "core_count", None)
+    return Tiling(programs=count) if count else Tiling()
 
 
 def interleave_gate_up(gate_up: Array, block: int) -> Array:
