@@ -44,7 +44,7 @@ from ravel_jax.config import GemmaConfig
 from ravel_jax.models.geglu_gemm import Tiling, tiling_for
 from ravel_jax.models.gemma import Modulation
 from ravel_jax.models.serving import set_attention, set_bias_apart, to_serving_layout, use_geglu_kernel
-from ravel_jax.models.pi0 import Pi0, PrefixContext
+from ravel_jax.models.pi0 import Pi0, PrefixContext, siglip_tokens
 
 Array = jax.Array
 
@@ -338,9 +338,10 @@ class JitWithOptions:
 
 class TwoStagePrefill:
     """The prefill, called from Python, as two executables dispatched back to back: SigLIP's
-    image tokens (`images`), then the LLM over them (`layers`). Traced inside another
-    transformation, and lowered for analysis (`lower`), it is one program (`whole`, a
-    JitWithOptions of the same function); all three compute the same values.
+    image tokens (`images`, over what `image_inputs(params, obs)` picks out: SigLIP's own
+    parameters and the cameras' images; `image_tokens`), then the LLM over them (`layers`).
+    Traced inside another transformation, and lowered for analysis (`lower`), it is one program
+    (`whole`, a JitWithOptions of the same function); all three compute the same values.
 
     On a GPU each executable runs as CUDA graphs. The host's launch of a large graph holds back
     its first kernel: at pi0.5 size the first of the one-program prefill's 708 kernels started
@@ -352,13 +353,17 @@ class TwoStagePrefill:
     (benchmarks/RESULTS.md, "The prefill in two executables").
     """
 
-    def __init__(self, whole: JitWithOptions, images, layers):
-        self.whole, self.images, self.layers = whole, images, layers
+    def __init__(self, whole: JitWithOptions, images, layers, image_inputs):
+        self.whole, self.images, self.layers, self.image_inputs = whole, images, layers, image_inputs
+
+    def image_tokens(self, params, obs) -> list:
+        """The images stage: one [B, P_img, D] array of SigLIP tokens per camera."""
+        return self.images(*self.image_inputs(params, obs))
 
     def __call__(self, params, obs, *rest):
         if _traced((params, obs, rest)):
             return self.whole(params, obs, *rest)
-        return self.layers(params, obs, self.images(params, obs), *rest)
+        return self.layers(params, obs, self.image_tokens(params, obs), *rest)
 
     def lower(self, *args):
         return self.whole.lower(*args)
@@ -573,8 +578,31 @@ class RollingPolicy:
             del spare  # donated: the context is written into its buffers
             return merge(params).prefill(obs)
 
-        def encode_images(params, obs) -> list:
-            return merge(params).embed_images([obs.images[key] for key in model_config.image_keys])
+        # The images stage takes SigLIP's parameters and the cameras' images alone: at pi0.5
+        # size 22 argument leaves against (params, obs)'s 58, each about 2 us of the host's
+        # dispatch on an H100 host, before the prefill's first kernel (benchmarks/RESULTS.md).
+        siglip_graphdef, siglip_state = nnx.split(model.PaliGemma.img)
+        siglip_treedef = jax.tree.structure(siglip_state)
+        if any(a is not b for a, b in zip(jax.tree.leaves(self.params["PaliGemma"]["img"]), jax.tree.leaves(siglip_state), strict=True)):
+            raise ValueError("RollingPolicy: SigLIP's state does not flatten like its part of the pure dict")
+
+        def image_inputs(params, obs) -> tuple[dict, list]:
+            try:
+                siglip_params = params["PaliGemma"]["img"]
+            except (KeyError, TypeError):  # not policy.params' tree: say what it should be
+                self._check_structure(jax.tree.structure(params), False)
+                raise
+            return siglip_params, [obs.images[key] for key in model_config.image_keys]
+
+        def encode_images(siglip_params, images) -> list:
+            leaves, treedef = jax.tree.flatten(siglip_params)
+            if treedef.num_leaves != siglip_treedef.num_leaves:
+                raise ValueError(
+                    f"SigLIP's parameters (params['PaliGemma']['img']) must have {siglip_treedef.num_leaves} "
+                    f"arrays, as this policy's; got {treedef.num_leaves}"
+                )
+            siglip = nnx.merge(siglip_graphdef, jax.tree.unflatten(siglip_treedef, leaves))
+            return siglip_tokens(siglip, images)
 
         def encode_layers(params, obs, image_tokens) -> PrefixContext:
             return merge(params).prefill(obs, image_tokens)
@@ -642,13 +670,14 @@ class RollingPolicy:
         prefill_jit = functools.partial(jax.jit, compiler_options=options) if options else jax.jit
         images = prefill_jit(encode_images)
         self.encode_context = TwoStagePrefill(
-            JitWithOptions(encode_context, options), images, prefill_jit(encode_layers)
+            JitWithOptions(encode_context, options), images, prefill_jit(encode_layers), image_inputs
         )
         # keep_unused: the spare is never read, and jit would otherwise drop it, and the aliasing.
         self.encode_context_into = TwoStagePrefill(
             JitWithOptions(encode_context_into, options, donate_argnums=2, keep_unused=True),
             images,
             prefill_jit(encode_layers_into, donate_argnums=3, keep_unused=True),
+            image_inputs,
         )
         self.copy_context = jax.jit(copy_context)
         self.rolling_step = jax.jit(rolling_step, donate_argnums=1)

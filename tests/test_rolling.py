@@ -209,8 +209,9 @@ def test_rolling_step_traces_once_over_100_steps(models):
 
 def test_encode_context_is_two_executables_with_the_one_program_prefills_values(models):
     """From Python the prefill runs SigLIP's executable, then the LLM's over its image tokens:
-    the context is the one-program prefill's bit for bit, each stage compiles once, and the
-    LLM stage refuses image tokens that do not match the cameras."""
+    the context is the one-program prefill's bit for bit, each stage compiles once, SigLIP's
+    reads its own parameters and the images alone, and the LLM stage refuses image tokens that
+    do not match the cameras."""
     _, model = models
     policy = RollingPolicy(model, RollingConfig(num_slots=5, actions_per_slot=2))
     prefill = policy.encode_context
@@ -219,8 +220,15 @@ def test_encode_context_is_two_executables_with_the_one_program_prefills_values(
         for got, expected in zip(jax.tree.leaves(prefill(policy.params, obs)), jax.tree.leaves(prefill.whole(policy.params, obs)), strict=True):
             np.testing.assert_array_equal(np.asarray(got), np.asarray(expected))
     assert prefill.images._cache_size() == 1 and prefill.layers._cache_size() == 1
-    tokens = prefill.images(policy.params, obs)
+    tokens = prefill.image_tokens(policy.params, obs)
     assert len(tokens) == len(model.config.image_keys)
+    # The images stage's arguments: SigLIP's parameters and the cameras' images, nothing else.
+    siglip_params, images = prefill.image_inputs(policy.params, obs)
+    expected = jax.tree.leaves(policy.params["PaliGemma"]["img"])
+    assert all(a is b for a, b in zip(jax.tree.leaves(siglip_params), expected, strict=True))
+    assert len(images) == len(model.config.image_keys)
+    with pytest.raises(ValueError, match=r"SigLIP's parameters \(params\['PaliGemma'\]\['img'\]\) must have \d+ arrays"):
+        prefill.images({"only": siglip_params["embedding"]}, images)
     with pytest.raises(ValueError, match=r"image_tokens: expected one array per camera \('base_0_rgb'.*found 2"):
         prefill.layers(policy.params, obs, tokens[:2])
 

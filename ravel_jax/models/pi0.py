@@ -74,6 +74,13 @@ class PaliGemma(nnx.Module):
         self.img = Siglip(config.vision, config.vlm.width, rngs=rngs, dtype=dtype)
 
 
+def siglip_tokens(siglip, images: Sequence[Array]) -> list[Array]:
+    """`Pi0.embed_images` with the SigLIP tower `siglip` (a Pi0's `PaliGemma.img`) alone:
+    tokens [B, P_img, D] of each camera batch images[c] [B, 224, 224, 3], the C batches as one."""
+    tokens = siglip(jnp.concatenate(list(images), axis=0))
+    return list(jnp.split(tokens, len(images), axis=0))
+
+
 class Pi0(nnx.Module):
     """openpi's pi0 / pi0.5 with per-token flow time and optional RAVEL offset conditioning."""
 
@@ -103,8 +110,7 @@ class Pi0(nnx.Module):
 
         The C batches go through SigLIP as one batch of C * B images: one pass over its weights
         instead of C, per image the computation of openpi's camera-by-camera loop."""
-        tokens = self.PaliGemma.img(jnp.concatenate(list(images), axis=0))
-        return list(jnp.split(tokens, len(images), axis=0))
+        return siglip_tokens(self.PaliGemma.img, images)
 
     def embed_prefix(self, obs, image_tokens: Sequence[Array] | None = None) -> tuple[Array, Array, Array]:
         """Image tokens of every camera, then text. Returns tokens [B, P, D], input mask [B, P],
