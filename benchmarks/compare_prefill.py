@@ -1,9 +1,11 @@
 """How far two ways of compiling the prefill (`RollingPolicy(prefill_gemms=...)`) are apart on
-one observation, at pi0.5 size with random bf16 weights: the largest difference in the KV cache,
-and in the first rolling step's actions from the same state.
+a batch of observations, at pi0.5 size with random weights (bf16, or float32 with
+--param-dtype): the largest difference in the KV cache, and in the first rolling step's actions
+from the same state. Observation 0 is whole; in the others of a --batch the second half of the
+prompt is padding, and in every other one the last camera is missing (its image mask off).
 
   python benchmarks/compare_prefill.py --layout serving --attention pallas_layers \\
-      --prefill-gemms cublas,cublas_geglu
+      --prefill-gemms cublas,cublas_geglu [--batch 2] [--param-dtype float32]
 
 Prints a Markdown table (and appends it to --results); run on a GPU for the GPU-only options.
 """
@@ -11,6 +13,7 @@ Prints a Markdown table (and appends it to --results); run on a GPU for the GPU-
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -23,12 +26,27 @@ from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.rolling import PREFILL_GEMMS, RollingConfig, RollingPolicy, temporal_offset
 
 
+def padded_batch(config, batch: int):
+    """`batch` random observations as one: observation 0 whole, in the others the second half of
+    the prompt padding, and in the odd ones the last camera missing."""
+    items = [random_observation(config, seed) for seed in range(batch)]
+    last = config.image_keys[-1]
+    for i, obs in enumerate(items[1:], start=1):
+        prompt_mask = obs.tokenized_prompt_mask.at[:, config.max_token_len // 2 :].set(False)
+        image_masks = {**obs.image_masks, last: obs.image_masks[last] & (i % 2 == 0)}
+        items[i] = dataclasses.replace(obs, tokenized_prompt_mask=prompt_mask, image_masks=image_masks)
+    return jax.tree.map(lambda *leaves: jnp.concatenate(leaves, axis=0), *items)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--layout", choices=["serving", "stacked"], default="serving")
     parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla")
     parser.add_argument("--prefill-gemms", required=True,
                         help=f"two of {', '.join(PREFILL_GEMMS)}, comma-separated: the reference, then the variant")
+    parser.add_argument("--batch", type=int, default=1, help="observations in the batch")
+    parser.add_argument("--param-dtype", choices=["bfloat16", "float32"], default="bfloat16",
+                        help="the weights' dtype (the activations are bf16 either way)")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--results", help="Markdown file to append the table to")
     args = parser.parse_args(argv)
@@ -38,13 +56,15 @@ def main(argv=None) -> None:
 
     config = benchmark_model_config(horizon=10, text_tokens=200, small=args.small)
     graphdef, params = random_params(config, seed=0)
-    obs = random_observation(config, 1)
-    delta = temporal_offset(jnp.array([3]), 10)
+    if args.param_dtype == "float32":
+        params = jax.tree.map(lambda a: a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a, params)
+    obs = padded_batch(config, args.batch)
+    delta = temporal_offset(jnp.full((args.batch,), 3), 10)
     results = []
     for name in names:
         policy = RollingPolicy(nnx.merge(graphdef, params), RollingConfig(10, 1), args.layout, args.attention, name)
         context = policy.encode_context(policy.params, obs)
-        state = policy.init_state(jax.random.key(2), 1)
+        state = policy.init_state(jax.random.key(2), args.batch)
         actions, _ = policy.rolling_step(policy.step_params(policy.params), state, context, delta, obs.state)
         results.append(
             (np.asarray(context.kv_cache.kv.astype(jnp.float32)), np.asarray(actions.astype(jnp.float32)))
@@ -57,7 +77,8 @@ def main(argv=None) -> None:
         print(f"{what}: largest |value| {np.abs(ref).max():.4g}, largest difference {diff.max():.4g}")
     publish(
         f"Prefill variants compared, {size_label(args.small)} {setup_label(args.layout, args.attention, '')}",
-        f"{provenance()}; batch 1, 3 cameras, 200 text tokens, random weights; {names[1]} against {names[0]}.",
+        f"{provenance()}; batch {args.batch}, 3 cameras, 200 text tokens, random {args.param_dtype} weights; "
+        f"{names[1]} against {names[0]}.",
         [markdown_table(["output", "largest value:", "largest difference:", "mean difference:"], rows)],
         args.results,
     )

@@ -34,7 +34,8 @@
 # made on the layer kernels' spare programs against a baseline tree, spare tile variants, both
 # profiles, and XLA's own overlap of independent products (bench_streams; about 200 s). Part V:
 # the LLM's gate/up product with its GeGLU as one Mosaic GPU kernel against cuBLAS and XLA's
-# GeGLU: outputs compared, rows in turns, the profile (about 330 s).
+# GeGLU: outputs compared (also a padded batch and float32 weights), rows in turns, the profile
+# (about 450 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
@@ -367,11 +368,15 @@ case $part in
         ;;
     V)  # the LLM's gate/up product with its GeGLU as one Mosaic GPU kernel (prefill_gemms
         # cublas_geglu; 0.85x cuBLAS and XLA's GeGLU alone on an H100) against cublas: the
-        # outputs compared, the rows in turns over two rounds, then the kernel's profile (about
-        # 330 s)
+        # outputs compared (batch 1, a padded batch of 2, float32 weights), the rows in turns
+        # over two rounds, then the kernel's profile (about 450 s)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step compare 200 compare_prefill.py --layout serving --attention pallas_layers \
             --prefill-gemms cublas,cublas_geglu --results "$out/compare.md"
+        step compare_batch 150 compare_prefill.py --layout serving --attention pallas_layers \
+            --prefill-gemms cublas,cublas_geglu --batch 2 --results "$out/compare.md"
+        step compare_f32 150 compare_prefill.py --layout serving --attention pallas_layers \
+            --prefill-gemms cublas,cublas_geglu --param-dtype float32 --results "$out/compare.md"
         for round in 1 2; do
             step cublas 110 bench_rolling.py --layout serving --attention pallas_layers --prefill-gemms cublas \
                 --prefill-repeats 30 --rows encode_context,sync_full_10 --label "round $round" --results "$out/geglu.md"

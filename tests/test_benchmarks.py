@@ -298,8 +298,9 @@ def test_compare_prefill_reports_both_outputs_and_rejects_one_option(tmp_path):
     # On the CPU both options compile alike (the bias barrier changes no value): no difference.
     run_script(
         "compare_prefill.py", "--small", "--layout", "serving", "--prefill-gemms", "cublas,autotuned",
-        "--results", str(results),
+        "--batch", "3", "--param-dtype", "float32", "--results", str(results),
     )
+    assert "batch 3, 3 cameras, 200 text tokens, random float32 weights" in results.read_text()
     (table,) = tables(results.read_text())
     assert [row["output"] for row in table] == ["KV cache", "first step's actions"]
     assert all(float(row["largest value"]) > 0 and float(row["largest difference"]) == 0 for row in table)
