@@ -294,7 +294,7 @@ def to_absolute(relative_dims: tuple[bool, ...] | None, actions: Array, state: A
 
 PREFILL_GEMMS = ("cublas", "autotuned", "cublas_geglu")
 # The XLA options `RollingPolicy.encode_context` is compiled with, per PREFILL_GEMMS entry.
-# "cublas_geglu" (serving layout, H100 or newer) compiles as "cublas" and runs the LLM's gate/up
+# "cublas_geglu" (serving layout, Hopper GPUs) compiles as "cublas" and runs the LLM's gate/up
 # product with its GeGLU as one Mosaic GPU kernel (`ravel_jax.models.geglu_gemm`).
 # "cublas" turns XLA's Triton GEMMs off for the prefill alone. In the serving layout, GEMMs that
 # autotuning moves from Triton to cuBLAS had their layer's slice of the stacked weights copied
@@ -418,22 +418,31 @@ def _compute_capability(device) -> float | None:
     return float(capability) if device.platform == "gpu" and capability is not None else None
 
 
+def _is_hopper(capability: float | None) -> bool:
+    """Whether a compute capability is Hopper's (9.x: H100, H200), whose warpgroup MMA
+    instructions the Mosaic GPU kernels use; Blackwell (10.0 and up) has other MMA instructions."""
+    return capability is not None and 9.0 <= capability < 10.0
+
+
 def _check_hopper(what: str) -> None:
-    """Raises where the default device is an NVIDIA GPU older than Hopper (compute capability
-    9.0), which the Mosaic GPU kernels need; other backends (a compile-only target, the CPU)
-    are left to the compiler."""
+    """Raises where the default device is an NVIDIA GPU other than Hopper, which the Mosaic GPU
+    kernels need; other backends (the CPU, where they run only interpreted) are left to the
+    compiler."""
     device = jax.devices()[0]
     capability = _compute_capability(device)
-    if capability is not None and capability < 9.0:
-        raise ValueError(f"{what} needs an H100 or newer (compute capability 9.0); {device.device_kind} has {capability}")
+    if capability is not None and not _is_hopper(capability):
+        raise ValueError(
+            f"{what} needs a Hopper GPU (H100 or H200: compute capability 9.x, for its warpgroup MMA); "
+            f"{device.device_kind} has {capability}"
+        )
 
 
 def default_prefill_gemms(layout: str, vlm: GemmaConfig, device=None) -> str:
     """The prefill's GEMMs of a policy not told (`RollingPolicy(prefill_gemms=None)`). The
     stacked layout keeps XLA's own choice, "autotuned" (openpi's compilation). The serving
-    layout takes "cublas_geglu" on an NVIDIA GPU of compute capability 9.0 or more (`device`,
-    default jax.devices()[0]) where the VLM's width and mlp_dim fit the GeGLU kernel's tiling,
-    and "cublas" elsewhere (the CPU, older GPUs, other widths). On one H100, in turns
+    layout takes "cublas_geglu" on a Hopper GPU (compute capability 9.x; `device`, default
+    jax.devices()[0]) where the VLM's width and mlp_dim fit the GeGLU kernel's tiling, and
+    "cublas" elsewhere (the CPU, other GPUs, other widths). On one H100, in turns
     (benchmarks/RESULTS.md, part V): encode_context 9.75 and 10.00 ms against cublas's 10.73
     and 10.67."""
     if layout != "serving":
@@ -441,7 +450,7 @@ def default_prefill_gemms(layout: str, vlm: GemmaConfig, device=None) -> str:
     capability = _compute_capability(jax.devices()[0] if device is None else device)
     tiling = Tiling()
     fits = vlm.width % tiling.depth == 0 and vlm.mlp_dim % tiling.block == 0
-    return "cublas_geglu" if fits and capability is not None and capability >= 9.0 else "cublas"
+    return "cublas_geglu" if fits and _is_hopper(capability) else "cublas"
 
 
 class RollingPolicy:
@@ -519,7 +528,7 @@ class RollingPolicy:
         it is.
         `prefill_gemms`: how the prefill executable's matrix products are compiled on a GPU,
         one of PREFILL_GEMMS; None takes `default_prefill_gemms(layout, model.config.vlm)`
-        ("cublas_geglu" in the serving layout on an H100 or newer). "cublas_geglu" also runs
+        ("cublas_geglu" in the serving layout on a Hopper GPU). "cublas_geglu" also runs
         the LLM's gate/up product with its GeGLU as one Mosaic GPU kernel, which interleaves
         that expert's gate_up columns in the policy's params
         (`ravel_jax.models.serving.use_geglu_kernel`)."""

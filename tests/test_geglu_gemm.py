@@ -95,12 +95,15 @@ def test_policy_runs_one_persistent_program_per_sm_of_its_gpu(model, monkeypatch
     assert policy.merge(policy.params).PaliGemma.llm.layers.mlp.geglu_tiling == Tiling(programs=114)
 
 
-def test_cublas_geglu_names_a_gpu_older_than_hopper(model, monkeypatch):
-    class A100:
-        platform, device_kind, compute_capability = "gpu", "NVIDIA A100-SXM4-80GB", "8.0"
+@pytest.mark.parametrize("kind, capability", [("NVIDIA A100-SXM4-80GB", "8.0"), ("NVIDIA B200", "10.0")])
+def test_cublas_geglu_names_a_gpu_other_than_hopper(model, monkeypatch, kind, capability):
+    """Before Hopper there is no warpgroup MMA, and Blackwell has other MMA instructions."""
 
-    monkeypatch.setattr(jax, "devices", lambda *_: [A100()])
-    with pytest.raises(ValueError, match=r"needs an H100 or newer \(compute capability 9.0\); NVIDIA A100-SXM4-80GB has 8.0"):
+    class Gpu:
+        platform, device_kind, compute_capability = "gpu", kind, capability
+
+    monkeypatch.setattr(jax, "devices", lambda *_: [Gpu()])
+    with pytest.raises(ValueError, match=rf"needs a Hopper GPU \(H100 or H200: compute capability 9.x, .*\); {kind} has {capability}"):
         RollingPolicy(model, RollingConfig(10, 1), "serving", prefill_gemms="cublas_geglu")
 
 

@@ -316,8 +316,9 @@ def test_prefill_gemms_is_checked_and_defaults_by_layout_card_and_widths(models)
         RollingPolicy(base, RollingConfig(num_slots=10), prefill_gemms="triton")
     vlm = GEMMA_VARIANTS["gemma_2b"]
     h100, a100 = _FakeGpu("NVIDIA H100 80GB HBM3", "9.0"), _FakeGpu("NVIDIA A100-SXM4-80GB", "8.0")
-    cpu = jax.devices("cpu")[0]
-    assert [default_prefill_gemms("serving", vlm, d) for d in (h100, a100, cpu)] == ["cublas_geglu", "cublas", "cublas"]
+    b200, cpu = _FakeGpu("NVIDIA B200", "10.0"), jax.devices("cpu")[0]
+    defaults = [default_prefill_gemms("serving", vlm, d) for d in (h100, a100, b200, cpu)]
+    assert defaults == ["cublas_geglu", "cublas", "cublas", "cublas"]
     assert default_prefill_gemms("stacked", vlm, h100) == "autotuned"
     # A width the kernel's tiling does not divide keeps cuBLAS's GEMM and XLA's GeGLU.
     assert default_prefill_gemms("serving", dataclasses.replace(vlm, mlp_dim=16400), h100) == "cublas"

@@ -170,7 +170,8 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
 def geglu_gemm(x: Array, stack: Array, layer: Array | int, *, tiling: Tiling = Tiling()) -> Array:
     """gelu_tanh(x Wg) * (x Wu) for rows x [M, D] and layer `layer` of the interleaved stack
     [L, D, 2F] (`interleave_gate_up` with tiling.block), read in place (a layer's slice would
-    be copied out for the kernel) -> [M, F] in the stack's dtype. Needs an H100 or newer, or
+    be copied out for the kernel) -> [M, F] in the stack's dtype. Needs a Hopper GPU (its
+    warpgroup MMA: H100, H200), or
     Pallas's GPU interpret mode (`plgpu.force_gpu_interpret_mode`), which runs it on the CPU."""
     m, d = x.shape
     depth, width = stack.shape[0], stack.shape[-1]

@@ -137,7 +137,7 @@ def set_bias_apart(model, apart: bool) -> Any:
 
 def use_geglu_kernel(model, tiling: Tiling = Tiling()) -> Any:
     """Runs the prefill expert's (expert 0's) gate/up product and GeGLU as one Mosaic GPU
-    kernel (`ravel_jax.models.geglu_gemm`; H100 or newer) in calls without a cache, in place;
+    kernel (`ravel_jax.models.geglu_gemm`; Hopper GPUs) in calls without a cache, in place;
     returns the model. Needs the serving layout: interleaves that expert's `gate_up` columns
     in blocks of `tiling.block` (once; the action expert's stay [gate | up])."""
     mlp = model.PaliGemma.llm.layers.mlp
