@@ -221,7 +221,7 @@ def main(argv=None) -> None:
     parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla")
     add_kernel_arguments(parser)
     parser.add_argument("--prefill-gemms", choices=PREFILL_GEMMS,
-                        help="how encode_context's GEMMs compile (default: the layout's)")
+                        help="how encode_context's GEMMs compile (default: default_prefill_gemms for the layout and card)")
     parser.add_argument("--results", help="Markdown file to append the table to")
     parser.add_argument("--json", help="file to write {row: {median, p95, max}} (ms) to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")

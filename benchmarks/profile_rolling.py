@@ -124,7 +124,7 @@ def main(argv=None) -> None:
     parser.add_argument("--function", choices=["rolling_step", "encode_context"], default="rolling_step")
     parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla")
     parser.add_argument("--prefill-gemms", choices=PREFILL_GEMMS,
-                        help="how encode_context's GEMMs compile (default: the layout's)")
+                        help="how encode_context's GEMMs compile (default: default_prefill_gemms for the layout and card)")
     add_kernel_arguments(parser)
     parser.add_argument(
         "--drop-outputs", action="store_true",

@@ -603,12 +603,14 @@ class RollingPolicy:
                 raise
             return siglip_params, [obs.images[key] for key in model_config.image_keys]
 
+        siglip_params_treedef = jax.tree.structure(self.params["PaliGemma"]["img"])
+
         def encode_images(siglip_params, images) -> list:
             leaves, treedef = jax.tree.flatten(siglip_params)
-            if treedef.num_leaves != siglip_treedef.num_leaves:
+            if treedef != siglip_params_treedef:
                 raise ValueError(
                     f"SigLIP's parameters (params['PaliGemma']['img']) must have {siglip_treedef.num_leaves} "
-                    f"arrays, as this policy's; got {treedef.num_leaves}"
+                    f"arrays in the structure of this policy's; got a tree of {treedef.num_leaves}"
                 )
             siglip = nnx.merge(siglip_graphdef, jax.tree.unflatten(siglip_treedef, leaves))
             return siglip_tokens(siglip, images)

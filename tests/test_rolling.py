@@ -229,6 +229,9 @@ def test_encode_context_is_two_executables_with_the_one_program_prefills_values(
     assert len(images) == len(model.config.image_keys)
     with pytest.raises(ValueError, match=r"SigLIP's parameters \(params\['PaliGemma'\]\['img'\]\) must have \d+ arrays"):
         prefill.images({"only": siglip_params["embedding"]}, images)
+    renamed = {f"leaf_{i}": leaf for i, leaf in enumerate(jax.tree.leaves(siglip_params))}  # as many arrays
+    with pytest.raises(ValueError, match=r"in the structure of this policy's; got a tree of \d+"):
+        prefill.images(renamed, images)
     with pytest.raises(ValueError, match=r"image_tokens: expected one array per camera \('base_0_rgb'.*found 2"):
         prefill.layers(policy.params, obs, tokens[:2])
 
