@@ -32,14 +32,15 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 from bench_rolling import (
-    add_kernel_arguments, apply_kernel_arguments, benchmark_model_config, random_observation, setup_label,
+    add_kernel_arguments, add_prefill_arguments, apply_kernel_arguments, benchmark_model_config, random_observation,
+    setup_label,
 )
 from flax import nnx
 from report import markdown_table, provenance, publish
 
 from ravel_jax.models.geglu_gemm import tiling_for
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS, to_serving_layout, use_geglu_kernel
-from ravel_jax.rolling import PREFILL_GEMMS, RollingConfig, RollingPolicy, default_prefill_gemms
+from ravel_jax.rolling import RollingConfig, RollingPolicy, default_prefill_attention, default_prefill_gemms
 
 HERE = Path(__file__).resolve().parent
 FUNCTIONS = (
@@ -87,11 +88,14 @@ def abstract_on(device, tree, dtype=None):
     return jax.tree.map(one, tree)
 
 
-def calls_of(device, layout: str, attention: str, prefill_gemms: str | None = None) -> dict:
+def calls_of(
+    device, layout: str, attention: str, prefill_gemms: str | None = None, prefill_attention: str | None = None
+) -> dict:
     """{function: [(jitted, abstract args), ...]} for the functions in FUNCTIONS: the
     executables one call runs, in order (the chunks run the prefill's, then their steps')."""
     config = benchmark_model_config(horizon=10, text_tokens=200, small=False)
     prefill_gemms = prefill_gemms or default_prefill_gemms(layout, config.vlm, device)
+    prefill_attention = prefill_attention or default_prefill_attention(layout, config, device)
 
     def build():
         model = config.create(nnx.Rngs(0))
@@ -104,7 +108,7 @@ def calls_of(device, layout: str, attention: str, prefill_gemms: str | None = No
     # policy sets the attention (on its own copy, as it does for every layout).
     policy = RollingPolicy(
         nnx.eval_shape(build), RollingConfig(10, 1), "stacked", attention,
-        prefill_gemms=prefill_gemms,
+        prefill_gemms=prefill_gemms, prefill_attention=prefill_attention,
     )
     on = lambda tree, dtype=None: abstract_on(device, tree, dtype)  # noqa: E731
     params = on(policy.params, jnp.bfloat16)  # bench_rolling's random_params are bf16 throughout
@@ -176,7 +180,7 @@ def kernel_kind(opcode: str, line: str) -> str:
             return "conv"
         if "triton" in target:
             return "triton"
-        if "mosaic_gpu" in target:  # the prefill's GeGLU product (prefill_gemms "cublas_geglu")
+        if "mosaic_gpu" in target:  # the prefill's GeGLU product ("cublas_geglu") and attention ("mosaic")
             return "mosaic"
         return target
     if opcode == "fusion":
@@ -234,8 +238,7 @@ def main(argv=None) -> None:
     add_kernel_arguments(parser)
     parser.add_argument("--functions", default="rolling_step,rolling_step_table",
                         help=f"comma-separated, of {', '.join(FUNCTIONS)}")
-    parser.add_argument("--prefill-gemms", choices=PREFILL_GEMMS,
-                        help="how encode_context's GEMMs compile (default: default_prefill_gemms for the layout and target)")
+    add_prefill_arguments(parser)
     parser.add_argument("--target", type=Path, default=HERE / "h100_sxm.txtpb")
     parser.add_argument("--hlo", type=Path, help="folder to write each function's optimised HLO to")
     parser.add_argument(
@@ -257,7 +260,7 @@ def main(argv=None) -> None:
     device = compile_only_device(args.target)
     if args.attention == "cudnn":
         answer_cudnn_checks_for_hopper()
-    calls = calls_of(device, args.layout, args.attention, args.prefill_gemms)
+    calls = calls_of(device, args.layout, args.attention, args.prefill_gemms, args.prefill_attention)
     rows, dependencies, seen = {}, {}, set()
     for name in wanted:
         counts, start = collections.Counter(), time.perf_counter()

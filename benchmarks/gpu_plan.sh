@@ -35,20 +35,21 @@
 # profiles, and XLA's own overlap of independent products (bench_streams; about 200 s). Part V:
 # the LLM's gate/up product with its GeGLU as one Mosaic GPU kernel against cuBLAS and XLA's
 # GeGLU: outputs compared (also a padded batch and float32 weights), rows in turns, the profile
-# (about 450 s).
+# (about 450 s). Part D: the prefill's attention as one Mosaic GPU kernel against XLA's, rows in
+# turns (about 330 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|X|Y
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|X|Y
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|X|Y}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|X|Y}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|X|Y}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|X|Y}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -385,6 +386,18 @@ case $part in
         done
         step profile 80 profile_rolling.py --layout serving --attention pallas_layers --prefill-gemms cublas_geglu \
             --function encode_context --drop-outputs --steps 10 --top 16 --results "$out/profile.md"
+        ;;
+    D)  # the prefill's attention as one Mosaic GPU kernel (prefill_attention mosaic, the Hopper
+        # default since a one-off script's two leases gave encode_context 0.99x) against XLA's
+        # einsums: the rows in turns over two rounds (about 330 s)
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        for round in 1 2; do
+            for attention in xla mosaic; do
+                step "$attention" 85 bench_rolling.py --layout serving --attention pallas_layers \
+                    --prefill-attention "$attention" --prefill-repeats 30 --rows encode_context,sync_full_10 \
+                    --label "round $round" --results "$out/attention.md"
+            done
+        done
         ;;
     U)  # the step's dispatch (0.11 to 0.46 ms on the H100s so far): its 58 argument leaves, or
         # the 139 kernels of its CUDA graph? And how much of its P95 is the host's?

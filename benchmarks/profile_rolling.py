@@ -24,12 +24,13 @@ import tempfile
 import jax
 import jax.numpy as jnp
 from bench_rolling import (
-    add_kernel_arguments, apply_kernel_arguments, benchmark_policy, dispatch_and_wall, setup_label, size_label,
+    add_kernel_arguments, add_prefill_arguments, apply_kernel_arguments, benchmark_policy, dispatch_and_wall,
+    setup_label, size_label,
 )
 from report import markdown_table, provenance, publish
 
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
-from ravel_jax.rolling import PREFILL_GEMMS, temporal_offset
+from ravel_jax.rolling import temporal_offset
 
 
 def trace_events(trace_dir: str) -> list[dict]:
@@ -123,8 +124,7 @@ def main(argv=None) -> None:
     parser.add_argument("--layout", choices=["serving", "stacked"], default="stacked")
     parser.add_argument("--function", choices=["rolling_step", "encode_context"], default="rolling_step")
     parser.add_argument("--attention", choices=ATTENTION_IMPLEMENTATIONS, default="xla")
-    parser.add_argument("--prefill-gemms", choices=PREFILL_GEMMS,
-                        help="how encode_context's GEMMs compile (default: default_prefill_gemms for the layout and card)")
+    add_prefill_arguments(parser)
     add_kernel_arguments(parser)
     parser.add_argument(
         "--drop-outputs", action="store_true",
@@ -137,7 +137,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     kernels_label = apply_kernel_arguments(args)
 
-    policy, obs = benchmark_policy(args.layout, args.attention, args.small, args.prefill_gemms)
+    policy, obs = benchmark_policy(args.layout, args.attention, args.small, args.prefill_gemms, args.prefill_attention)
     context = jax.block_until_ready(policy.encode_context(policy.params, obs))
     delta = temporal_offset(jnp.array([3]), 10)
     state = policy.init_state(jax.random.key(0), 1)
@@ -177,8 +177,11 @@ def main(argv=None) -> None:
     trace = trace_events(trace_dir)
     events = kernel_events(trace)
     steps = args.steps
-    # The prefill's GEMMs are named when --prefill-gemms chose them; the layout's default is not.
-    prefill = f"{policy.prefill_gemms} prefill GEMMs" if args.prefill_gemms else ""
+    # The prefill's GEMMs and attention are named where the flags chose them; defaults are not.
+    prefill = ", ".join(filter(None, [
+        f"{policy.prefill_gemms} prefill GEMMs" if args.prefill_gemms else "",
+        f"{policy.prefill_attention} prefill attention" if args.prefill_attention else "",
+    ]))
     top = per_name(events)[: args.top]
     host_top = per_name(host_events(trace))[: args.top]
     span, gaps = kernel_gaps(events, steps) if events else (0.0, [])

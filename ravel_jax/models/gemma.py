@@ -34,6 +34,7 @@ from ravel_jax.models.decode_gemms import (
     LAYER_TILINGS, RMS_EPS, ROPE_MAX_WAVELENGTH, Rope, matmul_residual, norm_matmul, split_counters,
 )
 from ravel_jax.models.linear import Dense, lecun_normal, zeros
+from ravel_jax.models.prefix_attention import prefix_attention
 from ravel_jax.models.scan import scan_layer_range, scan_layers, take_layers
 from ravel_jax.models.spare_products import SpareProduct
 
@@ -66,6 +67,18 @@ class KVCache(NamedTuple):
     def v(self) -> Array:
         """[*L, B, S, K, H]."""
         return self.kv[..., 1, :, :, :]
+
+
+class PrefixMask(NamedTuple):
+    """The attention mask of a prefix that attends bidirectionally (openpi's prefix-LM prefix,
+    every ar flag off): query t sees key s iff valid[t] and valid[s], kept as the tokens'
+    validity valid [B, T] so that the prefill's attention kernel (`prefix_attention`) can read
+    it. `dense()` is the [B, T, T] mask of `pi0.make_attn_mask`."""
+
+    valid: Array
+
+    def dense(self) -> Array:
+        return self.valid[:, :, None] & self.valid[:, None, :]
 
 
 class LayerCache(NamedTuple):
@@ -265,6 +278,10 @@ class Attention(nnx.Module):
         # `ravel_jax.models.serving.set_attention`). `interpret` runs Pallas's interpreter.
         self.implementation = "xla"
         self.interpret = False
+        # A `prefix_attention.Tiling`: calls without a cache given a `PrefixMask` run their
+        # attention as that Mosaic GPU kernel (`serving.use_prefix_attention`; with `interpret`,
+        # in the form Pallas's GPU interpreter runs); None: as above.
+        self.prefix_tiling = None
 
     def _project(self, i: int, x: Array) -> tuple[Array, Array, Array]:
         """q [B, T, N, H], k and v [B, T, K, H] of expert i's tokens x [B, T, D].
@@ -314,6 +331,19 @@ class Attention(nnx.Module):
         v = jnp.concatenate(vs, axis=1)
         new_kv = KVCache.stack(k, v)
         b, t, n, h = q.shape
+        if isinstance(mask, PrefixMask):
+            if cache is not None:
+                raise ValueError(
+                    "attention: a PrefixMask is a prefix's own mask; a cached call takes the dense [B, T, S] mask"
+                )
+            if mask.valid.shape != (b, t):
+                raise ValueError(f"attention PrefixMask: expected valid {(b, t)}, found {mask.valid.shape}")
+            if self.prefix_tiling is not None:
+                encoded = prefix_attention(
+                    q, k, v, mask.valid, tiling=self.prefix_tiling, registers=not self.interpret
+                )
+                return self._outputs(xs, encoded), new_kv
+            mask = mask.dense()
         if cache is not None and self.implementation in ("pallas", "pallas_layers"):
             # The kernels read the layer in the cache stack (the prefill keeps XLA's einsums).
             encoded = decode_attention(
@@ -620,7 +650,10 @@ class Gemma(nnx.Module):
         Args:
           xs: per expert, embedded tokens [B, T_i, D_i] or None (expert absent from this call).
           positions: [B, T] RoPE positions of the concatenated tokens (T = sum T_i).
-          mask: [B, T, S] which keys each query may attend; S = cache length + T.
+          mask: [B, T, S] which keys each query may attend; S = cache length + T; or, for a
+            bidirectional prefix without a cache, its `PrefixMask`, which the attention's
+            prefix kernel reads where set (`Attention.prefix_tiling`) and which is made dense
+            here otherwise.
           conds: per expert, the adaRMS conditioning [B, C] or [B, T_i, C], or None.
           modulations: per expert, its adaRMS modulations already computed (`Gemma.modulation`,
             or rows of a precomputed table), leading axes [B] or [B, T_i]; None where `conds`
@@ -639,6 +672,8 @@ class Gemma(nnx.Module):
                 f"KV cache: expected {self.depth} layers (kv [L, B, 2, S, K, H]), found kv "
                 f"{cache.kv.shape}"
             )
+        if isinstance(mask, PrefixMask) and (cache is not None or self.layers.attn.prefix_tiling is None):
+            mask = mask.dense()
         xs = [None if x is None else x.astype(self.dtype) for x in xs]
         modulations = list(modulations) if modulations is not None else [None] * len(xs)
         conds = list(conds) if conds is not None else [None] * len(xs)

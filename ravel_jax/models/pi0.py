@@ -29,7 +29,7 @@ from ravel_jax import flow
 from ravel_jax.config import Pi0Config
 from ravel_jax.errors import ObservationError
 from ravel_jax.models.fop import FastObservationPathway, FopObservation
-from ravel_jax.models.gemma import Gemma, KVCache, Modulation
+from ravel_jax.models.gemma import Gemma, KVCache, Modulation, PrefixMask
 from ravel_jax.models.linear import Dense
 from ravel_jax.models.siglip import Siglip
 
@@ -136,8 +136,10 @@ class Pi0(nnx.Module):
     def encode_prefix(self, obs, image_tokens: Sequence[Array] | None = None) -> tuple[PrefixContext, Array]:
         """The prefill: returns the PrefixContext and the VLM's final-normed outputs [B, P, D]
         (`image_tokens` as `embed_prefix`'s)."""
-        tokens, input_mask, ar_mask = self.embed_prefix(obs, image_tokens)
-        mask = make_attn_mask(input_mask, ar_mask)
+        tokens, input_mask, _ = self.embed_prefix(obs, image_tokens)
+        # Every ar flag is off: the mask is make_attn_mask's valid[t] & valid[s], kept as the
+        # validity for the prefill's attention kernel where the model runs it.
+        mask = PrefixMask(input_mask)
         positions = jnp.cumsum(input_mask.astype(jnp.int32), axis=1) - 1
         (prefix_out, _), kv = self.PaliGemma.llm([tokens, None], positions, mask)
         return PrefixContext(kv_cache=kv, prefix_mask=input_mask), prefix_out

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ravel_jax.models.geglu_gemm import Tiling, interleave_gate_up
+from ravel_jax.models.prefix_attention import Tiling as PrefixTiling
 
 
 class Weight(nnx.Module):
@@ -147,6 +148,23 @@ def use_geglu_kernel(model, tiling: Tiling = Tiling()) -> Any:
         raise ValueError(f"use_geglu_kernel: the model already runs it, with {mlp.geglu_tiling}")
     mlp.gate_up = nnx.Param(interleave_gate_up(mlp.gate_up[...], tiling.block))
     mlp.geglu_tiling = tiling
+    return model
+
+
+def use_prefix_attention(model, tiling: PrefixTiling = PrefixTiling()) -> Any:
+    """Runs the prefill's attention (calls without a cache over a `gemma.PrefixMask`) as one
+    Mosaic GPU kernel (`ravel_jax.models.prefix_attention`; Hopper GPUs), in place; returns the
+    model. The VLM needs one KV head (Gemma 2B's) and a head dim that is a multiple of 64."""
+    attn = model.PaliGemma.llm.layers.attn
+    vlm = model.config.vlm
+    if vlm.num_kv_heads != 1 or vlm.head_dim % 64:
+        raise ValueError(
+            f"use_prefix_attention: the kernel takes one KV head and a head dim that is a multiple of "
+            f"64; the VLM has {vlm.num_kv_heads} KV heads of dim {vlm.head_dim}"
+        )
+    if attn.prefix_tiling is not None:
+        raise ValueError(f"use_prefix_attention: the model already runs it, with {attn.prefix_tiling}")
+    attn.prefix_tiling = tiling
     return model
 
 

@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ravel_jax.config import Pi0Config
-from ravel_jax.models.gemma import KVCache
-from ravel_jax.models.pi0 import Pi0, PrefixContext, make_attn_mask
+from ravel_jax.models.gemma import KVCache, PrefixMask
+from ravel_jax.models.pi0 import Pi0, PrefixContext
 from ravel_jax.models.scan import scan_layer_range
 
 Array = jax.Array
@@ -139,7 +139,7 @@ def run_piece(model: Pi0, piece: Piece, carry: PrefillCarry, obs) -> PrefillCarr
     if piece.layers is not None:
         start, stop = piece.layers
         input_mask = carry.input_mask
-        mask = make_attn_mask(input_mask, jnp.zeros(input_mask.shape[1:], jnp.bool_))
+        mask = PrefixMask(input_mask)  # the prefix attends bidirectionally
         positions = jnp.cumsum(input_mask.astype(jnp.int32), axis=1) - 1
 
         def body(layer, xs, _):
