@@ -119,6 +119,7 @@ def test_rolling_mode_returns_one_slot_per_step(openpi_client, policy, rolling_s
     assert metadata["layout"] == "serving" and metadata["balance"] == "flops"
     assert metadata["modulation"] == "table"
     assert metadata["prefill_gemms"] == "cublas"  # the serving layout's default on the CPU
+    assert metadata["prefill_attention"] == "xla"
     replies = [client.infer(raw_observation(policy, seed)) for seed in range(4)]
     assert len(context_workers()) >= 1
     client._ws.close()

@@ -130,7 +130,8 @@ def policy_server(
     the pieces are cut ("flops", or "measured" on this device, `RuntimeKernels`); `modulation`
     where a step's adaRMS modulations come from ("dense" weights, or a precomputed "table",
     pi0.5 only, `RuntimeKernels`). The metadata frame names the mode and its settings,
-    among them `prefill_gemms`, the prefill's GEMMs that `RollingPolicy` took for this device.
+    among them `prefill_gemms` and `prefill_attention`, the prefill's GEMMs and attention that
+    `RollingPolicy` took for this device.
     """
     config = policy.model.config
     metadata = {
@@ -184,6 +185,7 @@ def policy_server(
             layout=layout,
             attention=attention,
             prefill_gemms=kernels.policy.prefill_gemms,
+            prefill_attention=kernels.policy.prefill_attention,
             design=runtime_config.design,
             control_hz=runtime_config.control_hz,
             delta0=runtime_config.delta0,
