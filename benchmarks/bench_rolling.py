@@ -161,18 +161,17 @@ def add_prefill_arguments(parser) -> None:
         help="how encode_context's GEMMs compile (default: default_prefill_gemms for the layout and card)",
     )
     parser.add_argument(
-        "--prefill-attention", choices=PREFILL_ATTENTIONS,
-        help="encode_context's attention (default: default_prefill_attention for the layout and card)",
+        "--prefill-attention", choices=PREFILL_ATTENTIONS, default="xla",
+        help="encode_context's attention: openpi's einsums, or the Mosaic GPU kernel (Hopper)",
     )
 
 
 def benchmark_policy(
-    layout: str, attention: str, small: bool, prefill_gemms: str | None = None,
-    prefill_attention: str | None = None,
+    layout: str, attention: str, small: bool, prefill_gemms: str | None = None, prefill_attention: str = "xla"
 ) -> tuple[RollingPolicy, Observation]:
     """The profiling scripts' RollingPolicy of K = 10 slots of h = 1 over `random_params` of
     `benchmark_model_config` (200 text tokens), in `layout` with `attention` (and
-    `prefill_gemms` and `prefill_attention`, None for the layout's and card's defaults), and a
+    `prefill_gemms`, None for the layout's and card's default, and `prefill_attention`), and a
     random observation of batch 1."""
     config = benchmark_model_config(horizon=10, text_tokens=200, small=small)
     graphdef, params = random_params(config, seed=0)

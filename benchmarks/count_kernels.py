@@ -40,7 +40,7 @@ from report import markdown_table, provenance, publish
 
 from ravel_jax.models.geglu_gemm import tiling_for
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS, to_serving_layout, use_geglu_kernel
-from ravel_jax.rolling import RollingConfig, RollingPolicy, default_prefill_attention, default_prefill_gemms
+from ravel_jax.rolling import RollingConfig, RollingPolicy, default_prefill_gemms
 
 HERE = Path(__file__).resolve().parent
 FUNCTIONS = (
@@ -89,13 +89,12 @@ def abstract_on(device, tree, dtype=None):
 
 
 def calls_of(
-    device, layout: str, attention: str, prefill_gemms: str | None = None, prefill_attention: str | None = None
+    device, layout: str, attention: str, prefill_gemms: str | None = None, prefill_attention: str = "xla"
 ) -> dict:
     """{function: [(jitted, abstract args), ...]} for the functions in FUNCTIONS: the
     executables one call runs, in order (the chunks run the prefill's, then their steps')."""
     config = benchmark_model_config(horizon=10, text_tokens=200, small=False)
     prefill_gemms = prefill_gemms or default_prefill_gemms(layout, config.vlm, device)
-    prefill_attention = prefill_attention or default_prefill_attention(layout, config, device)
 
     def build():
         model = config.create(nnx.Rngs(0))

@@ -387,13 +387,14 @@ case $part in
         step profile 80 profile_rolling.py --layout serving --attention pallas_layers --prefill-gemms cublas_geglu \
             --function encode_context --drop-outputs --steps 10 --top 16 --results "$out/profile.md"
         ;;
-    D)  # the prefill's attention as one Mosaic GPU kernel (prefill_attention mosaic, the Hopper
-        # default since a one-off script's two leases gave encode_context 0.99x) against XLA's
-        # einsums: the rows in turns over two rounds (about 330 s)
+    D)  # the prefill's attention as one Mosaic GPU kernel (prefill_attention mosaic; a one-off
+        # script's two leases gave encode_context 0.99x, this part's at b8fe92b 1.00x) against
+        # XLA's einsums: the rows in turns over two rounds (about 330 s; cold, the first step's
+        # compiles took its whole limit there)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         for round in 1 2; do
             for attention in xla mosaic; do
-                step "$attention" 85 bench_rolling.py --layout serving --attention pallas_layers \
+                step "$attention" 110 bench_rolling.py --layout serving --attention pallas_layers \
                     --prefill-attention "$attention" --prefill-repeats 30 --rows encode_context,sync_full_10 \
                     --label "round $round" --results "$out/attention.md"
             done

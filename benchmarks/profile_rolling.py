@@ -177,10 +177,10 @@ def main(argv=None) -> None:
     trace = trace_events(trace_dir)
     events = kernel_events(trace)
     steps = args.steps
-    # The prefill's GEMMs and attention are named where the flags chose them; defaults are not.
+    # The prefill's GEMMs and attention are named where the flags chose other than the defaults.
     prefill = ", ".join(filter(None, [
         f"{policy.prefill_gemms} prefill GEMMs" if args.prefill_gemms else "",
-        f"{policy.prefill_attention} prefill attention" if args.prefill_attention else "",
+        f"{policy.prefill_attention} prefill attention" if args.prefill_attention != "xla" else "",
     ]))
     top = per_name(events)[: args.top]
     host_top = per_name(host_events(trace))[: args.top]

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from ravel_jax.config import GemmaConfig, Pi0Config
+from ravel_jax.config import GemmaConfig
 from ravel_jax.models.geglu_gemm import Tiling, tiling_for
 from ravel_jax.models.gemma import Modulation
 from ravel_jax.models.serving import (
@@ -457,20 +457,6 @@ def default_prefill_gemms(layout: str, vlm: GemmaConfig, device=None) -> str:
     return "cublas_geglu" if fits and _is_hopper(capability) else "cublas"
 
 
-def default_prefill_attention(layout: str, config: Pi0Config, device=None) -> str:
-    """The prefill's attention of a policy not told (`RollingPolicy(prefill_attention=None)`):
-    "mosaic" (`ravel_jax.models.prefix_attention`'s kernel) in the serving layout on a Hopper
-    GPU (`device`, default jax.devices()[0]) for bfloat16 activations where the VLM has one KV
-    head and a head dim that is a multiple of 64 (Gemma 2B's); "xla" (openpi's einsums)
-    elsewhere. On one H100, in
-    turns over two leases (benchmarks/RESULTS.md, "the prefill's attention as one Mosaic GPU
-    kernel"): encode_context 0.99x XLA's attention's."""
-    capability = _compute_capability(jax.devices()[0] if device is None else device)
-    vlm = config.vlm
-    fits = vlm.num_kv_heads == 1 and vlm.head_dim % 64 == 0 and config.dtype == "bfloat16"
-    return "mosaic" if layout == "serving" and fits and _is_hopper(capability) else "xla"
-
-
 class RollingPolicy:
     """The jitted entry points of rolling inference for one model and one RollingConfig.
 
@@ -534,7 +520,7 @@ class RollingPolicy:
         layout: str = "stacked",
         attention: str = "xla",
         prefill_gemms: str | None = None,
-        prefill_attention: str | None = None,
+        prefill_attention: str = "xla",
     ):
         """`layout`: "stacked" runs the model's own arrays as a layer scan (openpi's numerics,
         bit for bit); "serving" fuses the projection weights and unrolls the layers
@@ -551,9 +537,10 @@ class RollingPolicy:
         the LLM's gate/up product with its GeGLU as one Mosaic GPU kernel, which interleaves
         that expert's gate_up columns in the policy's params
         (`ravel_jax.models.serving.use_geglu_kernel`).
-        `prefill_attention`: "xla" or "mosaic" (the prefill's attention as one Mosaic GPU
-        kernel, Hopper GPUs, `ravel_jax.models.serving.use_prefix_attention`); None takes
-        `default_prefill_attention(layout, model.config)`."""
+        `prefill_attention`: "xla" (openpi's einsums) or "mosaic" (the prefill's attention as
+        one Mosaic GPU kernel, Hopper GPUs, `ravel_jax.models.serving.use_prefix_attention`;
+        on an H100 encode_context took 0.987x, 0.988x and 1.004x XLA's in three leases,
+        benchmarks/RESULTS.md, so it is not the default)."""
         if layout not in ("serving", "stacked"):
             raise ValueError(f"layout must be 'serving' or 'stacked', got {layout!r}")
         if prefill_gemms is None:
@@ -572,8 +559,6 @@ class RollingPolicy:
                 raise ValueError("prefill_gemms 'cublas_geglu' reads the serving layout's gate_up: pass layout='serving'")
             _check_hopper("prefill_gemms 'cublas_geglu'")
             model = use_geglu_kernel(model, tiling_for(jax.devices()[0]))
-        if prefill_attention is None:
-            prefill_attention = default_prefill_attention(layout, model.config)
         if prefill_attention not in PREFILL_ATTENTIONS:
             raise ValueError(f"prefill_attention must be one of {PREFILL_ATTENTIONS}, got {prefill_attention!r}")
         if prefill_attention == "mosaic" and model.PaliGemma.llm.layers.attn.prefix_tiling is None:

@@ -17,7 +17,6 @@ from ravel_jax.observation import Observation
 from ravel_jax.rolling import (
     RollingConfig,
     RollingPolicy,
-    default_prefill_attention,
     default_prefill_gemms,
     init_rolling_state,
     rebase,
@@ -330,23 +329,12 @@ def test_prefill_gemms_is_checked_and_defaults_by_layout_card_and_widths(models)
     assert RollingPolicy(base, RollingConfig(num_slots=10), "serving").prefill_gemms == "cublas"  # on the CPU
 
 
-def test_prefill_attention_is_checked_and_defaults_by_layout_card_heads_and_dtype(models):
+def test_prefill_attention_is_checked_and_xla_unless_asked(models):
     base, _ = models
     with pytest.raises(ValueError, match=r"prefill_attention must be one of \('xla', 'mosaic'\), got 'flash'"):
         RollingPolicy(base, RollingConfig(num_slots=10), prefill_attention="flash")
-    fixture = dataclasses.replace(base.config, dtype="bfloat16")  # head dim 16: too small for the kernel
-    wide = {part: dataclasses.replace(getattr(fixture, part), head_dim=64) for part in ("vlm", "expert")}
-    config = dataclasses.replace(fixture, **wide)
-    h100, a100 = _FakeGpu("NVIDIA H100 80GB HBM3", "9.0"), _FakeGpu("NVIDIA A100-SXM4-80GB", "8.0")
-    b200, cpu = _FakeGpu("NVIDIA B200", "10.0"), jax.devices("cpu")[0]
-    assert default_prefill_attention("serving", fixture, h100) == "xla"
-    defaults = [default_prefill_attention("serving", config, d) for d in (h100, a100, b200, cpu)]
-    assert defaults == ["mosaic", "xla", "xla", "xla"]
-    assert default_prefill_attention("stacked", config, h100) == "xla"
-    assert default_prefill_attention("serving", dataclasses.replace(config, dtype="float32"), h100) == "xla"
-    two = {part: dataclasses.replace(c, num_kv_heads=2) for part, c in wide.items()}
-    assert default_prefill_attention("serving", dataclasses.replace(config, **two), h100) == "xla"
-    assert RollingPolicy(base, RollingConfig(num_slots=10), "serving").prefill_attention == "xla"  # on the CPU
+    assert RollingPolicy(base, RollingConfig(num_slots=10), "serving").prefill_attention == "xla"
+    assert base.PaliGemma.llm.layers.attn.prefix_tiling is None
     with pytest.raises(ValueError, match="1 KV heads of dim 16"):  # the fixture's VLM
         RollingPolicy(base, RollingConfig(num_slots=10), "serving", prefill_attention="mosaic")
 
