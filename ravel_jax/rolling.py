@@ -561,7 +561,13 @@ class RollingPolicy:
             model = use_geglu_kernel(model, tiling_for(jax.devices()[0]))
         if prefill_attention not in PREFILL_ATTENTIONS:
             raise ValueError(f"prefill_attention must be one of {PREFILL_ATTENTIONS}, got {prefill_attention!r}")
-        if prefill_attention == "mosaic" and model.PaliGemma.llm.layers.attn.prefix_tiling is None:
+        runs_kernel = model.PaliGemma.llm.layers.attn.prefix_tiling is not None
+        if runs_kernel and prefill_attention == "xla":
+            raise ValueError(
+                "prefill_attention 'xla': the model already runs the prefill's attention kernel "
+                "(use_prefix_attention); pass prefill_attention='mosaic'"
+            )
+        if prefill_attention == "mosaic" and not runs_kernel:
             _check_hopper("prefill_attention 'mosaic'")
             model = use_prefix_attention(model if layout == "serving" else nnx.merge(*nnx.split(model)))
         # The model's own layout, not `layout`: a model the caller already converted runs "stacked".

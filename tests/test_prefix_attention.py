@@ -124,6 +124,6 @@ def test_the_prefill_through_the_kernel_is_the_einsum_prefill_within_bf16_drift(
 
 
 def test_use_prefix_attention_needs_one_kv_head_of_a_multiple_of_64():
-    model = fixture_config().create(nnx.Rngs(0))  # head dim 16
+    model = nnx.eval_shape(lambda: fixture_config().create(nnx.Rngs(0)))  # head dim 16
     with pytest.raises(ValueError, match="1 KV heads of dim 16"):
         use_prefix_attention(model)

@@ -13,6 +13,7 @@ from flax import nnx
 from ravel_jax import flow
 from ravel_jax.config import GEMMA_VARIANTS, fixture_config
 from ravel_jax.models.pi0 import PrefixContext
+from ravel_jax.models.prefix_attention import Tiling as PrefixTiling
 from ravel_jax.observation import Observation
 from ravel_jax.rolling import (
     RollingConfig,
@@ -337,6 +338,10 @@ def test_prefill_attention_is_checked_and_xla_unless_asked(models):
     assert base.PaliGemma.llm.layers.attn.prefix_tiling is None
     with pytest.raises(ValueError, match="1 KV heads of dim 16"):  # the fixture's VLM
         RollingPolicy(base, RollingConfig(num_slots=10), "serving", prefill_attention="mosaic")
+    given = nnx.merge(*nnx.split(base))
+    given.PaliGemma.llm.layers.attn.prefix_tiling = PrefixTiling()  # as use_prefix_attention sets it
+    with pytest.raises(ValueError, match="already runs the prefill's attention kernel"):
+        RollingPolicy(given, RollingConfig(num_slots=10), "serving")
 
 
 def test_prefill_with_compiler_options_inlines_into_an_enclosing_jit(models):
