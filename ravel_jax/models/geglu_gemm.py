@@ -77,8 +77,9 @@ def interleave_gate_up(gate_up: Array, block: int) -> Array:
     return jnp.swapaxes(halves, -3, -2).reshape(*lead, d, width)
 
 
-def _swizzled(columns: int, dtype) -> tuple:
-    """Shared-memory transforms of a tile `columns` wide: 8-row tiles, the widest swizzle."""
+def swizzled(columns: int, dtype) -> tuple:
+    """Shared-memory transforms of a tile `columns` wide: 8-row tiles, the widest swizzle (the
+    Mosaic GPU kernels' TMA and warpgroup MMA operands, here and in `prefix_attention`)."""
     swizzle = plgpu.find_swizzle(columns * jnp.dtype(dtype).itemsize * 8)
     return (
         plgpu.TilingTransform((8, swizzle // jnp.dtype(dtype).itemsize)),
@@ -93,7 +94,7 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
     block, depth = tiling.block, tiling.depth
     rows = tiling.warpgroups * WARPGROUP_ROWS
     steps = x_gmem.shape[1] // depth
-    transforms = _swizzled(depth, x_gmem.dtype)
+    transforms = swizzled(depth, x_gmem.dtype)
 
     def pipeline(step, compute):
         return plgpu.emit_pipeline_warp_specialized(
@@ -192,7 +193,7 @@ def geglu_gemm(x: Array, stack: Array, layer: Array | int, *, tiling: Tiling = T
         scratch_types=[
             plgpu.SMEM(
                 (tiling.warpgroups, WARPGROUP_ROWS, tiling.block), stack.dtype,
-                transforms=_swizzled(tiling.block, stack.dtype),
+                transforms=swizzled(tiling.block, stack.dtype),
             )
         ],
         grid=(tiling.programs,) if tiling.programs else (pl.cdiv(rows.shape[0], tile_rows), f // tiling.block),

@@ -673,7 +673,7 @@ class Gemma(nnx.Module):
                 f"{cache.kv.shape}"
             )
         if isinstance(mask, PrefixMask) and (cache is not None or self.layers.attn.prefix_tiling is None):
-            mask = mask.dense()
+            mask = mask.dense()  # once, not in every layer of a scan (`Attention` would per call)
         xs = [None if x is None else x.astype(self.dtype) for x in xs]
         modulations = list(modulations) if modulations is not None else [None] * len(xs)
         conds = list(conds) if conds is not None else [None] * len(xs)

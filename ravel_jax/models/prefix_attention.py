@@ -43,6 +43,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from ravel_jax.models.decode_attention import MASK_VALUE
+from ravel_jax.models.geglu_gemm import swizzled
 
 Array = jax.Array
 
@@ -61,15 +62,6 @@ class Tiling(NamedTuple):
     stagger: bool = True
 
 
-def _swizzled(columns: int, dtype) -> tuple:
-    """Shared-memory transforms of a tile `columns` wide: 8-row tiles, the widest swizzle."""
-    swizzle = plgpu.find_swizzle(columns * jnp.dtype(dtype).itemsize * 8)
-    return (
-        plgpu.TilingTransform((8, swizzle // jnp.dtype(dtype).itemsize)),
-        plgpu.SwizzleTransform(swizzle),
-    )
-
-
 def _kernel(
     q_gmem, k_gmem, v_gmem, row_ok_gmem, key_ok_gmem, out_gmem, scoped, *, tiling: Tiling, keys: int,
     registers: bool,
@@ -81,7 +73,7 @@ def _kernel(
     block_kv, stages = tiling.block_kv, tiling.stages
     batch = lax.axis_index("batch")
     wg = lax.axis_index("wg")
-    rows = q_gmem.shape[1]
+    rows, h = q_gmem.shape[1:]
     steps = pl.cdiv(keys, block_kv)
     last_start = k_gmem.shape[1] - block_kv  # where a key block that would run past S' starts
 
@@ -133,7 +125,6 @@ def _kernel(
             rescale = lax.broadcast_in_dim(alpha, (BLOCK_ROWS, h), [0])
             return p.astype(v_smem.dtype), rescale, m_new, l * alpha + p.sum(axis=1)
 
-        h = q_gmem.shape[2]
         loop = (keys_of, v_smem, valid_keys, probabilities, (k_ready, v_ready, k_free, v_free), steps, stages)
         if registers:
             acc, l = _pipelined_steps(q_tile, *loop)
@@ -315,7 +306,7 @@ def prefix_attention(
         k_rows, v_rows, keys = jnp.pad(k_rows, pad), jnp.pad(v_rows, pad), jnp.pad(keys, pad[:2])
     total_rows = q_rows.shape[1]
     programs = pl.cdiv(pl.cdiv(total_rows, BLOCK_ROWS), tiling.warpgroups)
-    transforms = _swizzled(h, q.dtype)
+    transforms = swizzled(h, q.dtype)
 
     def entry(*refs):
         pl.run_scoped(
@@ -327,7 +318,7 @@ def prefix_attention(
                 plgpu.SMEM((tiling.stages, block_kv), jnp.float32),
                 *(() if registers else [
                     plgpu.SMEM(
-                        (tiling.warpgroups, BLOCK_ROWS, block_kv), q.dtype, transforms=_swizzled(block_kv, q.dtype)
+                        (tiling.warpgroups, BLOCK_ROWS, block_kv), q.dtype, transforms=swizzled(block_kv, q.dtype)
                     )
                 ]),
             ),
