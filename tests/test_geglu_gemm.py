@@ -149,7 +149,7 @@ def _bf16_unit(values: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize(
     "rows, tiling",
     [
-        (300, Tiling(programs=3)),  # persistent programs; the last row tile starts at 300 - 256
+        (300, Tiling(programs=3)),  # persistent programs; padded to 304 rows, the last tile at 48
         (300, Tiling(programs=0)),  # one program per tile
         (100, Tiling(programs=2)),  # fewer rows than a tile: padded with zero rows
     ],
@@ -174,6 +174,17 @@ def test_kernel_is_the_gemm_and_geglu_within_one_bf16_unit(rows, tiling):
     difference = np.abs(out - expected)
     assert np.all(difference <= flip + _bf16_unit(np.maximum(np.abs(out), np.abs(expected))))
     assert np.mean(difference == 0) > 0.99
+
+
+@pytest.mark.parametrize("rows", [968, 969, 300])
+def test_the_kernel_lowers_for_hopper_at_pi05_width(rows):
+    """The kernel lowered for CUDA on the CPU (Mosaic GPU's layout inference and shared-memory
+    budget) for pi0.5's prefill of 968 tokens and for row counts that are not a multiple of 8,
+    which failed layout inference before the rows were padded to one."""
+    x = jax.ShapeDtypeStruct((rows, 2048), jnp.bfloat16)
+    stack = jax.ShapeDtypeStruct((18, 2048, 32768), jnp.bfloat16)
+    lowered = jax.jit(lambda x, stack: geglu_gemm(x, stack, 3)).trace(x, stack).lower(lowering_platforms=("cuda",))
+    assert "mosaic_gpu" in lowered.as_text()
 
 
 def test_kernel_path_gives_a_float32_stack_the_bfloat16_stacks_values():

@@ -69,6 +69,25 @@ def test_kernel_is_openpis_attention_within_its_own_bf16_error(tokens, heads, he
     assert error <= 1.25 * openpi_error, (error, openpi_error)
 
 
+@pytest.mark.parametrize(
+    "tokens, heads, tiling",
+    [
+        (968, 8, Tiling()),  # pi0.5's prefix: 3 cameras and 200 text tokens
+        (968, 8, Tiling(warpgroups=2)),
+        (969, 8, Tiling()),  # keys not a multiple of 8: failed Mosaic's layout inference unpadded
+        (37, 3, Tiling()),  # fewer keys than a step, rows not a multiple of 8
+    ],
+)
+def test_the_gpu_form_lowers_for_hopper(tokens, heads, tiling):
+    """The GPU's form (registers=True, which the interpreter cannot run), lowered for CUDA on the
+    CPU: Mosaic GPU's layout inference and shared-memory budget accept it at head dim 256."""
+    q = jax.ShapeDtypeStruct((1, tokens, heads, 256), jnp.bfloat16)
+    k = jax.ShapeDtypeStruct((1, tokens, 1, 256), jnp.bfloat16)
+    valid = jax.ShapeDtypeStruct((1, tokens), jnp.bool_)
+    lowered = jax.jit(lambda *a: prefix_attention(*a, tiling=tiling)).trace(q, k, k, valid)
+    assert "mosaic_gpu" in lowered.lower(lowering_platforms=("cuda",)).as_text()
+
+
 def test_a_padding_query_gets_the_mean_of_all_values_as_in_openpi():
     """A query whose token is invalid sees every logit at the mask value, so openpi's softmax
     is uniform over all S keys, valid or not: its output is the mean of v."""

@@ -77,12 +77,21 @@ def interleave_gate_up(gate_up: Array, block: int) -> Array:
     return jnp.swapaxes(halves, -3, -2).reshape(*lead, d, width)
 
 
+TILE_ROWS = 8  # rows of `swizzled`'s shared-memory tiles: a TMA copy into them starts at a multiple
+
+
+def whole_tiles(count: int) -> int:
+    """`count` rows rounded up to a multiple of TILE_ROWS."""
+    return -(-count // TILE_ROWS) * TILE_ROWS
+
+
 def swizzled(columns: int, dtype) -> tuple:
-    """Shared-memory transforms of a tile `columns` wide: 8-row tiles, the widest swizzle (the
-    Mosaic GPU kernels' TMA and warpgroup MMA operands, here and in `prefix_attention`)."""
+    """Shared-memory transforms of a tile `columns` wide: TILE_ROWS-row tiles, the widest
+    swizzle (the Mosaic GPU kernels' TMA and warpgroup MMA operands, here and in
+    `prefix_attention`)."""
     swizzle = plgpu.find_swizzle(columns * jnp.dtype(dtype).itemsize * 8)
     return (
-        plgpu.TilingTransform((8, swizzle // jnp.dtype(dtype).itemsize)),
+        plgpu.TilingTransform((TILE_ROWS, swizzle // jnp.dtype(dtype).itemsize)),
         plgpu.SwizzleTransform(swizzle),
     )
 
@@ -184,8 +193,11 @@ def geglu_gemm(x: Array, stack: Array, layer: Array | int, *, tiling: Tiling = T
     if d % tiling.depth:
         raise ValueError(f"geglu_gemm: D = {d} is not a multiple of the tiling's depth {tiling.depth}")
     tile_rows = tiling.warpgroups * WARPGROUP_ROWS
-    # Fewer rows than a tile: zeros make up the tile, and their activations (zeros) are dropped.
-    rows = jnp.pad(x.astype(stack.dtype), ((0, max(tile_rows - m, 0)), (0, 0)))
+    # Zero rows make up a tile where there are fewer rows, and a multiple of TILE_ROWS where
+    # there are not (the last tile starts at M - R, and a TMA copy at a multiple of TILE_ROWS);
+    # their activations (zeros) are dropped.
+    padded = max(tile_rows, whole_tiles(m))
+    rows = jnp.pad(x.astype(stack.dtype), ((0, padded - m), (0, 0)))
     f = width // 2
     out = plgpu.kernel(
         functools.partial(_kernel, tiling=tiling),

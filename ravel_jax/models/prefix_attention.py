@@ -20,8 +20,10 @@ the online softmax runs over all S keys).
 
 Rows and keys: a last row block (or key block) that would run past the end starts early, at
 rows - 64 (keys - block_kv); its rows shared with the block before are written again with the
-same values, and its keys already counted are left out of the softmax (so nothing is padded or
-sliced). Fewer rows or keys than one block are padded, the padded keys left out the same way.
+same values, and its keys already counted are left out of the softmax. A TMA copy into the
+swizzled shared-memory tiles must start at a multiple of their 8 rows (`geglu_gemm.TILE_ROWS`),
+so rows and keys are padded to a multiple of 8 (pi0.5's 968 tokens of 8 heads need none), and
+to one block where there are fewer; the padded keys are left out the same way.
 
 Numerics: logits accumulate in float32 from the bf16 products, the softmax runs in float32 (in
 base 2: the logits scaled by log2(e) before the mask), the probabilities are rounded to bf16 for
@@ -43,7 +45,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from ravel_jax.models.decode_attention import MASK_VALUE
-from ravel_jax.models.geglu_gemm import swizzled
+from ravel_jax.models.geglu_gemm import swizzled, whole_tiles
 
 Array = jax.Array
 
@@ -268,6 +270,12 @@ def _pipelined_steps(q_tile, keys_of, v_smem, valid_keys, probabilities, barrier
     return result
 
 
+def _padding(count: int, block: int) -> int:
+    """How many rows (keys) to add to `count` for blocks of `block`: up to one block, else up
+    to a multiple of `geglu_gemm.TILE_ROWS` (see the module's docstring)."""
+    return max(block, whole_tiles(count)) - count
+
+
 def prefix_attention(
     q: Array, k: Array, v: Array, valid: Array, *, tiling: Tiling = Tiling(), registers: bool = True
 ) -> Array:
@@ -298,11 +306,11 @@ def prefix_attention(
     keys = valid.astype(jnp.float32)
     q_rows = q.reshape(b, t * n, h)
     k_rows, v_rows = k.reshape(b, t, h), v.reshape(b, t, h)
-    if t * n < BLOCK_ROWS:  # too few rows for one block: zero rows, dropped below
-        q_rows = jnp.pad(q_rows, ((0, 0), (0, BLOCK_ROWS - t * n), (0, 0)))
-        rows = jnp.pad(rows, ((0, 0), (0, BLOCK_ROWS - t * n)))
-    if t < block_kv:  # too few keys for one step: padding the kernel leaves out
-        pad = ((0, 0), (0, block_kv - t), (0, 0))
+    if (row_pad := _padding(t * n, BLOCK_ROWS)) > 0:  # zero rows, dropped below
+        q_rows = jnp.pad(q_rows, ((0, 0), (0, row_pad), (0, 0)))
+        rows = jnp.pad(rows, ((0, 0), (0, row_pad)))
+    if (key_pad := _padding(t, block_kv)) > 0:  # keys the kernel leaves out
+        pad = ((0, 0), (0, key_pad), (0, 0))
         k_rows, v_rows, keys = jnp.pad(k_rows, pad), jnp.pad(v_rows, pad), jnp.pad(keys, pad[:2])
     total_rows = q_rows.shape[1]
     programs = pl.cdiv(pl.cdiv(total_rows, BLOCK_ROWS), tiling.warpgroups)
