@@ -43,7 +43,7 @@ from flax import nnx
 from report import markdown_table, provenance, publish
 
 from ravel_jax.config import Pi0Config
-from ravel_jax.models import grid_dependency, spare_products
+from ravel_jax.models import grid_dependency, prefix_attention, spare_products
 from ravel_jax.models.decode_gemms import LAYER_TILINGS, parse_layer_tilings
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.observation import Observation
@@ -94,8 +94,8 @@ def benchmark_model_config(horizon: int, text_tokens: int, small: bool) -> Pi0Co
 
 
 def add_kernel_arguments(parser: argparse.ArgumentParser) -> None:
-    """The Pallas kernels' settings that benchmarks try: --layer-tilings, --early-release and
-    --spare-tiles."""
+    """The kernels' settings that benchmarks try: --layer-tilings, --early-release,
+    --spare-tiles and --prefix-tiling."""
     parser.add_argument(
         "--layer-tilings", default="",
         help="pallas_layers' product tilings to use instead of decode_gemms.LAYER_TILINGS', e.g. "
@@ -111,6 +111,11 @@ def add_kernel_arguments(parser: argparse.ArgumentParser) -> None:
         help="the spare programs' tiles of the adaRMS modulations, NxK: N output columns by K inner "
         "elements a step (ravel_jax.models.spare_products.BLOCK_N, BLOCK_K), e.g. 32x256",
     )
+    parser.add_argument(
+        "--prefix-tiling", default="",
+        help="the prefill attention kernel's tiling under --prefill-attention mosaic, KxS[wW][u] "
+        "(ravel_jax.models.prefix_attention.Tiling.parse), e.g. 64x3",
+    )
 
 
 def setup_label(layout: str, attention: str, kernels_label: str) -> str:
@@ -120,16 +125,21 @@ def setup_label(layout: str, attention: str, kernels_label: str) -> str:
 
 def apply_kernel_arguments(args: argparse.Namespace) -> str:
     """Puts `add_kernel_arguments`' settings where the kernels read them when they are traced
-    (decode_gemms.LAYER_TILINGS, grid_dependency.EARLY_RELEASE, spare_products' tiles); returns
-    a label for the tables, "" where none are given."""
+    (decode_gemms.LAYER_TILINGS, grid_dependency.EARLY_RELEASE, spare_products' tiles,
+    prefix_attention.TILING); returns a label for the tables, "" where none are given."""
     tilings = parse_layer_tilings(args.layer_tilings)
     LAYER_TILINGS.update(tilings)
     grid_dependency.EARLY_RELEASE = args.early_release
     if args.spare_tiles:
         spare_products.BLOCK_N, spare_products.BLOCK_K = spare_products.parse_tiles(args.spare_tiles)
+    if args.prefix_tiling and getattr(args, "prefill_attention", None) != "mosaic":
+        raise SystemExit("--prefix-tiling is the kernel's: it needs --prefill-attention mosaic")
+    if args.prefix_tiling:
+        prefix_attention.TILING = prefix_attention.Tiling.parse(args.prefix_tiling)
     parts = [
         f"tilings {args.layer_tilings}" if tilings else "", "early release" if args.early_release else "",
         f"spare tiles {args.spare_tiles}" if args.spare_tiles else "",
+        f"prefix tiling {args.prefix_tiling}" if args.prefix_tiling else "",
     ]
     return ", ".join(filter(None, parts))
 

@@ -36,20 +36,20 @@
 # the LLM's gate/up product with its GeGLU as one Mosaic GPU kernel against cuBLAS and XLA's
 # GeGLU: outputs compared (also a padded batch and float32 weights), rows in turns, the profile
 # (about 450 s). Part D: the prefill's attention as one Mosaic GPU kernel against XLA's, rows in
-# turns (about 330 s).
+# turns (about 330 s). Part PA: that kernel's tilings alone and in the prefill (about 550 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|X|Y
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|X|Y}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|H|I|J|K|L|M|N|O|P|Q|T|U|V|X|Y}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -400,6 +400,25 @@ case $part in
             done
         done
         ;;
+    PA)  # the prefill's attention kernel over tilings: 3 stages fit since the key validity comes
+        # from global memory (2 stages left each step about one step's time to land its keys and
+        # values). The kernel alone against XLA's einsums, then encode_context and prefill + 10
+        # steps under xla and two tilings, in turns over two rounds (about 550 s; cold, the first
+        # step compiles without a cache)
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step kernel 150 bench_prefix_attention.py --tilings 64x2,64x3,64x2w2,64x3u --repeats 200 \
+            --results "$out/kernel.md"
+        for round in 1 2; do
+            step xla 110 bench_rolling.py --layout serving --attention pallas_layers --prefill-attention xla \
+                --prefill-repeats 30 --rows encode_context,sync_full_10 --label "round $round" \
+                --results "$out/attention.md"
+            for tiling in 64x2 64x3; do
+                step "mosaic_$tiling" 110 bench_rolling.py --layout serving --attention pallas_layers \
+                    --prefill-attention mosaic --prefix-tiling "$tiling" --prefill-repeats 30 \
+                    --rows encode_context,sync_full_10 --label "round $round" --results "$out/attention.md"
+            done
+        done
+        ;;
     U)  # the step's dispatch (0.11 to 0.46 ms on the H100s so far): its 58 argument leaves, or
         # the 139 kernels of its CUDA graph? And how much of its P95 is the host's?
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
@@ -416,7 +435,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, E, F, G, H, I, J, K, L, M, N, O, P, Q, T, U, X or Y, got $part" >&2
+        echo "part must be A, B, C, D, E, F, G, H, I, J, K, L, M, N, O, P, PA, Q, T, U, V, X or Y, got $part" >&2
         exit 2
         ;;
 esac

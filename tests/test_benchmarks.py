@@ -85,7 +85,7 @@ def test_plan_passes_only_flags_its_scripts_take():
     assert scripts == {
         "bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py",
         "bench_decode_attention.py", "bench_decode_gemms.py", "bench_dispatch.py", "bench_prefill_graphs.py",
-        "bench_streams.py", "compare_prefill.py",
+        "bench_streams.py", "compare_prefill.py", "bench_prefix_attention.py",
     }
     helps = {script: run_script(script, "--help").stdout for script in scripts}
     # rolling_variants hands the flags it does not take to bench_rolling.
@@ -255,6 +255,20 @@ def test_bench_decode_attention_checks_each_kernel_then_reports_ratios(tmp_path)
     for row in table[1:]:
         assert 0 < float(row["max abs diff"]) < 3e-2  # bf16 rounding, not a wrong block
         assert float(row["per layer us"]) == pytest.approx(float(row["median us"]) / 2, abs=0.05)
+
+
+def test_bench_prefix_attention_checks_each_tiling_then_reports_ratios(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    run_script(
+        "bench_prefix_attention.py", "--tokens", "100", "--heads", "2", "--head-dim", "64", "--layers", "2",
+        "--repeats", "1", "--tilings", "64x2,64x3", "--interpret", "--results", str(results),
+    )
+    (table,) = tables(results.read_text())
+    assert [row["variant"] for row in table] == ["xla", "mosaic_64x2", "mosaic_64x3"]
+    openpi_error = float(re.search(r"openpi's bf16 einsums: ([0-9.e+-]+)\)", results.read_text()).group(1))
+    assert table[0]["ratio to xla"] == "1.000" and float(table[0]["error"]) == openpi_error
+    for row in table[1:]:
+        assert 0 < float(row["error"]) <= 1.25 * openpi_error  # bf16 rounding, not a lost block
 
 
 def test_bench_decode_gemms_checks_each_kernel_then_reports_ratios(tmp_path):

@@ -49,6 +49,9 @@ def _openpi(q, k, v, valid, dtype):
         (40, 1, 128, [(30, 40)], Tiling()),
         # Three key steps over 2 stages: the slots are reused.
         (150, 2, 64, [(140, 150)], Tiling()),
+        # Five key steps over 3 stages (the most an H100 fits at head dim 256), invalid keys
+        # across a step boundary.
+        (260, 1, 64, [(100, 130), (250, 260)], Tiling(stages=3)),
     ],
 )
 def test_kernel_is_openpis_attention_within_its_own_bf16_error(tokens, heads, head_dim, invalid, tiling):
@@ -73,9 +76,10 @@ def test_kernel_is_openpis_attention_within_its_own_bf16_error(tokens, heads, he
     "tokens, heads, tiling",
     [
         (968, 8, Tiling()),  # pi0.5's prefix: 3 cameras and 200 text tokens
+        (968, 8, Tiling(stages=3)),  # the most stages that fit at head dim 256
         (968, 8, Tiling(warpgroups=2)),
         (969, 8, Tiling()),  # keys not a multiple of 8: failed Mosaic's layout inference unpadded
-        (37, 3, Tiling()),  # fewer keys than a step, rows not a multiple of 8
+        (37, 3, Tiling(stages=3)),  # fewer keys than a step, rows not a multiple of 8
     ],
 )
 def test_the_gpu_form_lowers_for_hopper(tokens, heads, tiling):
@@ -98,6 +102,13 @@ def test_a_padding_query_gets_the_mean_of_all_values_as_in_openpi():
     mean = np.asarray(v.astype(jnp.float32)).mean(axis=1)[0, 0]
     np.testing.assert_allclose(out[0, 60:, 0], np.broadcast_to(mean, (10, 64)), atol=4e-3)
     assert np.abs(out[0, :60, 0] - mean).max() > 0.1  # the valid queries attend as they should
+
+
+def test_tilings_parse_from_their_names():
+    assert Tiling.parse("64x3") == Tiling(64, 3)
+    assert Tiling.parse("64x2w2u") == Tiling(64, 2, 2, stagger=False)
+    with pytest.raises(ValueError, match="'64' is not KxS"):
+        Tiling.parse("64")
 
 
 def test_kernel_inputs_are_checked():

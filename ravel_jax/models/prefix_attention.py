@@ -6,11 +6,11 @@ XLA runs a prefill layer's attention as three kernels: the logits GEMM writing f
 a prefill on an H100, benchmarks/RESULTS.md). Here each program keeps its query rows' logits on
 chip: with one KV head the queries are the token-major rows [T * N, H] of q (row t * N + n is
 token t, head n), every row attends over the same keys, and a block of 64 rows is one warpgroup's
-accumulator. A memory warpgroup streams the keys, their validity and the values [block_kv, H]
-through TMA, `stages` steps ahead; the compute warpgroup runs QK^T, the online softmax and PV with
-warpgroup MMAs, step j + 1's QK^T on the tensor cores while step j's softmax runs
-(`_pipelined_steps`). All programs read the same keys, so each starts its walk at another key
-block (`Tiling.stagger`).
+accumulator. A memory warpgroup streams the keys and the values [block_kv, H] through TMA,
+`stages` steps ahead; the compute warpgroup reads each step's key validity from global memory a
+step ahead, and runs QK^T, the online softmax and PV with warpgroup MMAs, step j + 1's QK^T on
+the tensor cores while step j's softmax runs (`_pipelined_steps`). All programs read the same
+keys, so each starts its walk at another key block (`Tiling.stagger`).
 
 Masking: a prefix attends bidirectionally, so openpi's mask is valid[t] & valid[s] for the
 tokens' validity `valid` [B, T] (`gemma.PrefixMask`). Its logits are where(mask, q.k,
@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 from typing import NamedTuple
 
 import jax
@@ -56,12 +57,29 @@ LOG2E = math.log2(math.e)
 class Tiling(NamedTuple):
     """`block_kv` keys per pipeline step, `stages` steps of keys and values in shared memory,
     `warpgroups` compute warpgroups per program (64 query rows each, sharing the stream), and
-    `stagger`: each program starts its walk over the key blocks at another block."""
+    `stagger`: each program starts its walk over the key blocks at another block. At head dim
+    256 a stage is 64 KB (bf16 keys and values of 64 keys) and a warpgroup's query rows 32 KB,
+    so 3 stages of one warpgroup (224 KB) is the most that fits an H100's 227 KB."""
 
     block_kv: int = 64
     stages: int = 2
     warpgroups: int = 1
     stagger: bool = True
+
+    @classmethod
+    def parse(cls, text: str) -> Tiling:
+        """'KxS[wW][u]': K keys a step, S stages, W compute warpgroups (1 where left out), u for
+        unstaggered walks; '64x3' is Tiling(64, 3), '64x2w2u' Tiling(64, 2, 2, stagger=False)."""
+        match = re.fullmatch(r"(\d+)x(\d+)(?:w(\d+))?(u?)", text)
+        if match is None:
+            raise ValueError(f"prefix attention tiling {text!r} is not KxS[wW][u] (e.g. 64x2, 64x3, 64x2w2, 64x2u)")
+        keys, stages, warpgroups, unstaggered = match.groups()
+        return cls(int(keys), int(stages), int(warpgroups or 1), stagger=not unstaggered)
+
+
+# The tiling `serving.use_prefix_attention` gives a model where it is given none (the benchmarks'
+# --prefix-tiling sets another before they build their policies).
+TILING = Tiling()
 
 
 def _kernel(
@@ -71,7 +89,7 @@ def _kernel(
     """q_gmem, out_gmem [B, R, H] (R = T * N query rows, token-major); k_gmem, v_gmem [B, S', H]
     (S' >= block_kv: `keys` real keys, then padding); row_ok_gmem [B, R] and key_ok_gmem [B, S']
     float32, 1 where the row's (key's) token is valid. `registers`: see `prefix_attention`."""
-    (q_smem, k_smem, v_smem, ok_smem, *p_smem), (k_ready, v_ready, ok_ready, q_ready), (k_free, v_free) = scoped
+    (q_smem, k_smem, v_smem, *p_smem), (k_ready, v_ready, q_ready), (k_free, v_free) = scoped
     block_kv, stages = tiling.block_kv, tiling.stages
     batch = lax.axis_index("batch")
     wg = lax.axis_index("wg")
@@ -104,17 +122,17 @@ def _kernel(
         def keys_of(slot):  # the slot's keys as QK^T's B operand [H, block_kv]
             return k_smem.at[slot].transpose((1, 0))
 
-        def valid_keys(step):
-            """The step's key validity [64, block_kv]: read before its slot is released (the
-            slot's next keys and their validity may land once it is)."""
-            slot = lax.rem(step, stages)
-            plgpu.barrier_wait(ok_ready.at[slot])
-            key_ok = plgpu.load(ok_smem.at[slot], layout=plgpu.Layout.WGMMA.reduce(0), optimized=False)
-            return lax.broadcast_in_dim(key_ok > 0, (BLOCK_ROWS, block_kv), [1])
+        def key_validity(step):
+            """The validity [block_kv] (1 where valid) of the step's keys, from global memory:
+            the loops load it a step ahead, so that its latency is off the step's path."""
+            block = pl.ds(key_start(step), block_kv)
+            return plgpu.load(key_ok_gmem.at[batch, block], layout=plgpu.Layout.WGMMA.reduce(0), optimized=False)
 
         def probabilities(s, key_ok, step, m, l):
             """The step's probabilities [64, block_kv] (relative to the new running maximum),
-            the factor rescaling what came before, the new maximum and sum, of its logits s."""
+            the factor rescaling what came before, the new maximum and sum, of its logits s and
+            its keys' validity key_ok [block_kv] (`key_validity`)."""
+            key_ok = lax.broadcast_in_dim(key_ok > 0, (BLOCK_ROWS, block_kv), [1])
             # Keys of this step not counted before (a last block starting early) and not padding.
             key = plgpu.broadcasted_iota(jnp.int32, (BLOCK_ROWS, block_kv), 1, layout=plgpu.Layout.WGMMA)
             key = key + key_start(step)
@@ -127,7 +145,7 @@ def _kernel(
             rescale = lax.broadcast_in_dim(alpha, (BLOCK_ROWS, h), [0])
             return p.astype(v_smem.dtype), rescale, m_new, l * alpha + p.sum(axis=1)
 
-        loop = (keys_of, v_smem, valid_keys, probabilities, (k_ready, v_ready, k_free, v_free), steps, stages)
+        loop = (keys_of, v_smem, key_validity, probabilities, (k_ready, v_ready, k_free, v_free), steps, stages)
         if registers:
             acc, l = _pipelined_steps(q_tile, *loop)
         else:
@@ -142,13 +160,12 @@ def _kernel(
         plgpu.set_max_registers(40, action="decrease")
 
         def fetch(step, slot, wait: bool):
-            """The step's keys (with their validity), then its values, into `slot`, each once
-            the slot's last keys (values) are consumed where `wait`."""
+            """The step's keys, then its values, into `slot`, each once the slot's last keys
+            (values) are consumed where `wait`."""
             block = pl.ds(key_start(step), block_kv)
             if wait:
                 plgpu.barrier_wait(k_free.at[slot])
             plgpu.copy_gmem_to_smem(k_gmem.at[batch, block], k_smem.at[slot], k_ready.at[slot])
-            plgpu.copy_gmem_to_smem(key_ok_gmem.at[batch, block], ok_smem.at[slot], ok_ready.at[slot])
             if wait:
                 plgpu.barrier_wait(v_free.at[slot])
             plgpu.copy_gmem_to_smem(v_gmem.at[batch, block], v_smem.at[slot], v_ready.at[slot])
@@ -180,7 +197,7 @@ def _release(free, step, steps, stages):
         plgpu.barrier_arrive(free.at[lax.rem(step, stages)])
 
 
-def _serial_steps(q_tile, keys_of, v_smem, valid_keys, probabilities, barriers, steps, stages, p_tile):
+def _serial_steps(q_tile, keys_of, v_smem, key_validity, probabilities, barriers, steps, stages, p_tile):
     """The interpreter's step loop: each step's QK^T, then its softmax, then its PV from the
     probabilities in shared memory (p_tile [64, block_kv]), one after another. Returns the
     accumulator [64, H] and the softmax's sums [64]."""
@@ -188,8 +205,9 @@ def _serial_steps(q_tile, keys_of, v_smem, valid_keys, probabilities, barriers, 
     h = v_smem.shape[-1]
 
     def step_fn(step, carry):
-        acc, m, l = carry
+        acc, m, l, key_ok = carry
         slot = lax.rem(step, stages)
+        following_ok = key_validity(step + 1)  # past the last step: a block read and not used
         plgpu.barrier_wait(k_ready.at[slot])
 
         def logits(acc_ref):
@@ -198,7 +216,6 @@ def _serial_steps(q_tile, keys_of, v_smem, valid_keys, probabilities, barriers, 
             return acc_ref[...]
 
         s = pl.run_scoped(logits, plgpu.ACC((BLOCK_ROWS, p_tile.shape[1]), jnp.float32))
-        key_ok = valid_keys(step)
         _release(k_free, step, steps, stages)
         p, alpha, m, l = probabilities(s, key_ok, step, m, l)
         p_tile[...] = p
@@ -212,14 +229,14 @@ def _serial_steps(q_tile, keys_of, v_smem, valid_keys, probabilities, barriers, 
 
         acc = acc * alpha + pl.run_scoped(values, plgpu.ACC((BLOCK_ROWS, h), jnp.float32))
         _release(v_free, step, steps, stages)
-        return acc, m, l
+        return acc, m, l, following_ok
 
     acc0 = plgpu.layout_cast(jnp.zeros((BLOCK_ROWS, h), jnp.float32), plgpu.Layout.WGMMA)
-    acc, _, l = lax.fori_loop(0, steps, step_fn, (acc0, *_running_softmax()))
+    acc, _, l, _ = lax.fori_loop(0, steps, step_fn, (acc0, *_running_softmax(), key_validity(0)))
     return acc, l
 
 
-def _pipelined_steps(q_tile, keys_of, v_smem, valid_keys, probabilities, barriers, steps, stages):
+def _pipelined_steps(q_tile, keys_of, v_smem, key_validity, probabilities, barriers, steps, stages):
     """The GPU's step loop: step j + 1's QK^T runs on the tensor cores while step j's softmax
     runs, and step j's PV (its probabilities in registers as the A operand) accumulates in place
     while step j + 1's logits are read. In flight at step j's start, oldest first: QK^T of j,
@@ -241,11 +258,11 @@ def _pipelined_steps(q_tile, keys_of, v_smem, valid_keys, probabilities, barrier
         plgpu.wgmma(s_ref, q_tile, keys_of(0))
 
         def step_fn(step, carry):
-            m, l = carry
+            m, l, key_ok = carry
             slot = lax.rem(step, stages)
+            following_ok = key_validity(step + 1)  # past the last step: a block read and not used
             pl.when(step == 0)(wait_all)  # no PV in flight yet
             s = plgpu.wgmma_accumulator_load(s_ref, wait_n=1)  # this step's QK^T done
-            key_ok = valid_keys(step)
             _release(k_free, step, steps, stages)
 
             @pl.when(step + 1 < steps)
@@ -262,9 +279,9 @@ def _pipelined_steps(q_tile, keys_of, v_smem, valid_keys, probabilities, barrier
             acc_ref[...] = acc * alpha
             plgpu.barrier_wait(v_ready.at[slot])
             plgpu.wgmma(acc_ref, p, v_smem.at[slot])
-            return m, l
+            return m, l, following_ok
 
-        _, l = lax.fori_loop(0, steps, step_fn, _running_softmax())
+        _, l, _ = lax.fori_loop(0, steps, step_fn, (*_running_softmax(), key_validity(0)))
         return plgpu.wgmma_accumulator_load(acc_ref, wait_n=0), l
 
     return result
@@ -323,7 +340,6 @@ def prefix_attention(
                 plgpu.SMEM((tiling.warpgroups, BLOCK_ROWS, h), q.dtype, transforms=transforms),
                 plgpu.SMEM((tiling.stages, block_kv, h), q.dtype, transforms=transforms),
                 plgpu.SMEM((tiling.stages, block_kv, h), q.dtype, transforms=transforms),
-                plgpu.SMEM((tiling.stages, block_kv), jnp.float32),
                 *(() if registers else [
                     plgpu.SMEM(
                         (tiling.warpgroups, BLOCK_ROWS, block_kv), q.dtype, transforms=swizzled(block_kv, q.dtype)
@@ -331,7 +347,6 @@ def prefix_attention(
                 ]),
             ),
             (
-                plgpu.Barrier(num_barriers=tiling.stages),
                 plgpu.Barrier(num_barriers=tiling.stages),
                 plgpu.Barrier(num_barriers=tiling.stages),
                 plgpu.Barrier(num_barriers=tiling.warpgroups),

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ravel_jax.models.geglu_gemm import Tiling, interleave_gate_up
+from ravel_jax.models import prefix_attention
 from ravel_jax.models.prefix_attention import Tiling as PrefixTiling
 
 
@@ -151,10 +152,11 @@ def use_geglu_kernel(model, tiling: Tiling = Tiling()) -> Any:
     return model
 
 
-def use_prefix_attention(model, tiling: PrefixTiling = PrefixTiling()) -> Any:
+def use_prefix_attention(model, tiling: PrefixTiling | None = None) -> Any:
     """Runs the prefill's attention (calls without a cache over a `gemma.PrefixMask`) as one
-    Mosaic GPU kernel (`ravel_jax.models.prefix_attention`; Hopper GPUs), in place; returns the
-    model. The VLM needs one KV head (Gemma 2B's) and a head dim that is a multiple of 64."""
+    Mosaic GPU kernel (`ravel_jax.models.prefix_attention`; Hopper GPUs) with `tiling`
+    (`prefix_attention.TILING` where None), in place; returns the model. The VLM needs one KV
+    head (Gemma 2B's) and a head dim that is a multiple of 64."""
     attn = model.PaliGemma.llm.layers.attn
     vlm = model.config.vlm
     if vlm.num_kv_heads != 1 or vlm.head_dim % 64:
@@ -164,7 +166,7 @@ def use_prefix_attention(model, tiling: PrefixTiling = PrefixTiling()) -> Any:
         )
     if attn.prefix_tiling is not None:
         raise ValueError(f"use_prefix_attention: the model already runs it, with {attn.prefix_tiling}")
-    attn.prefix_tiling = tiling
+    attn.prefix_tiling = prefix_attention.TILING if tiling is None else tiling
     return model
 
 
