@@ -320,7 +320,8 @@ class JitWithOptions:
     traced inside another transformation (jax refuses compiler options on a nested jit; there
     the enclosing program's compilation applies). Both give the same function; only the GEMM
     backends, and with them the rounding, may differ. `lower` and `_cache_size` are the
-    Python-call executable's."""
+    Python-call executable's, as is `trace` (whose `lower(lowering_platforms=...)` lowers for
+    another backend than this host's)."""
 
     def __init__(self, fn, compiler_options: dict | None, **jit_kwargs):
         self.traced = jax.jit(fn, **jit_kwargs)
@@ -336,6 +337,9 @@ class JitWithOptions:
     def lower(self, *args):
         return self.called.lower(*args)
 
+    def trace(self, *args):
+        return self.called.trace(*args)
+
     def _cache_size(self) -> int:
         return self.called._cache_size()
 
@@ -344,8 +348,9 @@ class TwoStagePrefill:
     """The prefill, called from Python, as two executables dispatched back to back: SigLIP's
     image tokens (`images`, over what `image_inputs(params, obs)` picks out: SigLIP's own
     parameters and the cameras' images; `image_tokens`), then the LLM over them (`layers`).
-    Traced inside another transformation, and lowered for analysis (`lower`), it is one program
-    (`whole`, a JitWithOptions of the same function); all three compute the same values.
+    Traced inside another transformation, and lowered or traced for analysis (`lower`,
+    `trace`), it is one program (`whole`, a JitWithOptions of the same function); all three
+    compute the same values.
 
     On a GPU each executable runs as CUDA graphs. The host's launch of a large graph holds back
     its first kernel: at pi0.5 size the first of the one-program prefill's 708 kernels started
@@ -371,6 +376,9 @@ class TwoStagePrefill:
 
     def lower(self, *args):
         return self.whole.lower(*args)
+
+    def trace(self, *args):
+        return self.whole.trace(*args)
 
     def _cache_size(self) -> int:
         """The most executables either stage holds (1 once every call has the same shapes)."""

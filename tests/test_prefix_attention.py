@@ -17,6 +17,8 @@ from ravel_jax.config import GemmaConfig, SiglipConfig, fixture_config
 from ravel_jax.models.gemma import PrefixMask, einsum_attention
 from ravel_jax.models.prefix_attention import Tiling, prefix_attention
 from ravel_jax.models.serving import to_serving_layout, use_prefix_attention
+from ravel_jax.observation import Observation
+from ravel_jax.rolling import RollingConfig, RollingPolicy
 
 
 def _interpreted():
@@ -151,6 +153,23 @@ def test_the_prefill_through_the_kernel_is_the_einsum_prefill_within_bf16_drift(
     assert 0 < drift <= 0.05 * np.abs(einsum_kv).max(), drift
     with pytest.raises(ValueError, match="already runs it"):
         use_prefix_attention(kernel_model)
+
+
+def test_the_hopper_serving_prefill_lowers_for_cuda_where_no_count_is_a_multiple_of_8():
+    """The serving policy's prefill with both Mosaic GPU kernels (the GeGLU product, Hopper's
+    default, and the attention), lowered for CUDA on the CPU at 93 tokens of batch 3 (279 rows
+    for the GeGLU kernel): both failed Mosaic's layout inference there before they padded their
+    rows and keys to a multiple of 8."""
+    config = dataclasses.replace(_config(), max_token_len=45)
+    policy = RollingPolicy(
+        config.create(nnx.Rngs(0)), RollingConfig(config.action_horizon, 1), "serving", "xla",
+        prefill_gemms="cublas_geglu", prefill_attention="mosaic",
+    )
+    obs = Observation.zeros(config, 3)
+    assert obs.tokenized_prompt.shape[1] + 3 * 16 == 93
+    lowered = policy.encode_context.trace(policy.params, obs).lower(lowering_platforms=("cuda",))
+    # Each layer's GeGLU and attention, before XLA drops the last layer's unused ones.
+    assert lowered.as_text().count("stablehlo.custom_call @mosaic_gpu") == 2 * config.vlm.depth
 
 
 def test_use_prefix_attention_needs_one_kv_head_of_a_multiple_of_64():
