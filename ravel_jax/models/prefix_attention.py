@@ -86,9 +86,10 @@ def _kernel(
     q_gmem, k_gmem, v_gmem, row_ok_gmem, key_ok_gmem, out_gmem, scoped, *, tiling: Tiling, keys: int,
     registers: bool,
 ):
-    """q_gmem, out_gmem [B, R, H] (R = T * N query rows, token-major); k_gmem, v_gmem [B, S', H]
-    (S' >= block_kv: `keys` real keys, then padding); row_ok_gmem [B, R] and key_ok_gmem [B, S']
-    float32, 1 where the row's (key's) token is valid. `registers`: see `prefix_attention`."""
+    """q_gmem, out_gmem [B, R, H] (R >= 64 query rows, token-major: T * N, then padding);
+    k_gmem, v_gmem [B, S', H] (S' >= block_kv: `keys` real keys, then padding), R and S'
+    multiples of 8 (`_padding`); row_ok_gmem [B, R] and key_ok_gmem [B, S'] float32, 1 where the
+    row's (key's) token is valid. `registers`: see `prefix_attention`."""
     (q_smem, k_smem, v_smem, *p_smem), (k_ready, v_ready, q_ready), (k_free, v_free) = scoped
     block_kv, stages = tiling.block_kv, tiling.stages
     batch = lax.axis_index("batch")
