@@ -9,14 +9,16 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from ravel_jax.config import fixture_config
+from ravel_jax.config import Pi0Config, fixture_config
 from ravel_jax.models import gemma
 from ravel_jax.models.decode_attention import decode_attention, decode_attention_qkv
 from ravel_jax.models.decode_gemms import Rope, Tiling, matmul_residual, norm_matmul, split_counters
 from ravel_jax.models.gemma import apply_rope, rms_normalize
 from ravel_jax.observation import Observation
 from ravel_jax.models.serving import set_attention, to_serving_layout
-from ravel_jax.rolling import RollingConfig, build_modulation_table, init_rolling_state, rolling_update
+from ravel_jax.rolling import (
+    RollingConfig, RollingPolicy, build_modulation_table, init_rolling_state, rolling_update,
+)
 
 LAYERS, WIDTH, INNER = 3, 64, 128
 
@@ -334,3 +336,24 @@ def test_pallas_layers_with_fop_adapters_carry_the_modulation_rows_across_segmen
     expected, got = step(model), step(fused)
     assert float(jnp.max(jnp.abs(expected))) > 0.1
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("pi05", [True, False])
+def test_the_pallas_layers_step_lowers_for_an_h100_at_openpis_size(pi05):
+    """The rolling step under pallas_layers at openpi's sizes (K = 10, h = 1), lowered for CUDA
+    on the CPU under an abstract H100 (Pallas's Triton lowering reads the device's kind): the
+    kernels' real tilings and blocks, which the interpreted tests at fixture size do not reach,
+    give each of the 18 layers its six Triton kernels."""
+    config = Pi0Config(pi05=pi05, action_horizon=10, max_token_len=200 if pi05 else 48, offset_conditioning=True)
+    model = nnx.eval_shape(lambda: to_serving_layout(config.create(nnx.Rngs(0))))
+    policy = RollingPolicy(model, RollingConfig(10, 1), "stacked", "pallas_layers", prefill_gemms="cublas")
+    state = jax.eval_shape(lambda: policy.init_state(jax.random.key(0), 1))
+    obs = jax.eval_shape(lambda: Observation.zeros(config, 1))
+    context = jax.eval_shape(policy.encode_context, policy.params, obs)
+    h100 = jax.sharding.AbstractDevice(device_kind="NVIDIA H100 80GB HBM3", num_cores=132, platform="cuda")
+    with jax.sharding.use_abstract_mesh(jax.sharding.AbstractMesh((1,), ("x",), abstract_device=h100)):
+        traced = policy.rolling_step.trace(
+            policy.params, state, context, jax.ShapeDtypeStruct((1,), jnp.float32), obs.state
+        )
+        text = traced.lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count("__gpu$xla.gpu.triton") == 6 * config.expert.depth
