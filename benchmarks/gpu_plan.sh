@@ -403,15 +403,15 @@ case $part in
     PA)  # the prefill's attention kernel over tilings: 3 stages fit since the key validity comes
         # from global memory (2 stages left each step about one step's time to land its keys and
         # values). The kernel alone against XLA's einsums, then encode_context and prefill + 10
-        # steps under xla and two tilings, in turns over two rounds (about 550 s; cold, the first
-        # step compiles without a cache)
+        # steps under xla and two tilings, in turns over two rounds (about 500 s; cold, the first
+        # prefill step compiles without a cache, so it has 200 s: part D's 110 s cut it off)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step kernel 150 bench_prefix_attention.py --tilings 64x2,64x3,64x2w2,64x3u --repeats 200 \
+        step kernel 100 bench_prefix_attention.py --tilings 64x2,64x3,64x2w2,64x3u --repeats 200 \
             --results "$out/kernel.md"
         for round in 1 2; do
-            step xla 110 bench_rolling.py --layout serving --attention pallas_layers --prefill-attention xla \
-                --prefill-repeats 30 --rows encode_context,sync_full_10 --label "round $round" \
-                --results "$out/attention.md"
+            step xla $((round==1?200:110)) bench_rolling.py --layout serving --attention pallas_layers \
+                --prefill-attention xla --prefill-repeats 30 --rows encode_context,sync_full_10 \
+                --label "round $round" --results "$out/attention.md"
             for tiling in 64x2 64x3; do
                 step "mosaic_$tiling" 110 bench_rolling.py --layout serving --attention pallas_layers \
                     --prefill-attention mosaic --prefix-tiling "$tiling" --prefill-repeats 30 \
