@@ -132,9 +132,9 @@ def apply_kernel_arguments(args: argparse.Namespace) -> str:
     grid_dependency.EARLY_RELEASE = args.early_release
     if args.spare_tiles:
         spare_products.BLOCK_N, spare_products.BLOCK_K = spare_products.parse_tiles(args.spare_tiles)
-    if args.prefix_tiling and getattr(args, "prefill_attention", None) != "mosaic":
-        raise SystemExit("--prefix-tiling is the kernel's: it needs --prefill-attention mosaic")
     if args.prefix_tiling:
+        if getattr(args, "prefill_attention", None) != "mosaic":
+            raise SystemExit("--prefix-tiling is the kernel's: it needs --prefill-attention mosaic")
         prefix_attention.TILING = prefix_attention.Tiling.parse(args.prefix_tiling)
     parts = [
         f"tilings {args.layer_tilings}" if tilings else "", "early release" if args.early_release else "",

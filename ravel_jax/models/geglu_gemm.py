@@ -80,9 +80,11 @@ def interleave_gate_up(gate_up: Array, block: int) -> Array:
 TILE_ROWS = 8  # rows of `swizzled`'s shared-memory tiles: a TMA copy into them starts at a multiple
 
 
-def whole_tiles(count: int) -> int:
-    """`count` rows rounded up to a multiple of TILE_ROWS."""
-    return -(-count // TILE_ROWS) * TILE_ROWS
+def padding(count: int, block: int) -> int:
+    """Rows to add to `count` rows (or keys) that a kernel reads in blocks of `block` through
+    TMA into `swizzled` tiles: up to one block where there are fewer, else up to a multiple of
+    TILE_ROWS (a last block starts at count - block, and a copy at a multiple of TILE_ROWS)."""
+    return max(block, -(-count // TILE_ROWS) * TILE_ROWS) - count
 
 
 def swizzled(columns: int, dtype) -> tuple:
@@ -193,11 +195,8 @@ def geglu_gemm(x: Array, stack: Array, layer: Array | int, *, tiling: Tiling = T
     if d % tiling.depth:
         raise ValueError(f"geglu_gemm: D = {d} is not a multiple of the tiling's depth {tiling.depth}")
     tile_rows = tiling.warpgroups * WARPGROUP_ROWS
-    # Zero rows make up a tile where there are fewer rows, and a multiple of TILE_ROWS where
-    # there are not (the last tile starts at M - R, and a TMA copy at a multiple of TILE_ROWS);
-    # their activations (zeros) are dropped.
-    padded = max(tile_rows, whole_tiles(m))
-    rows = jnp.pad(x.astype(stack.dtype), ((0, padded - m), (0, 0)))
+    # Zero rows (`padding`), whose activations (zeros) are dropped.
+    rows = jnp.pad(x.astype(stack.dtype), ((0, padding(m, tile_rows)), (0, 0)))
     f = width // 2
     out = plgpu.kernel(
         functools.partial(_kernel, tiling=tiling),

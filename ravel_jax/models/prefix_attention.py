@@ -46,7 +46,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from ravel_jax.models.decode_attention import MASK_VALUE
-from ravel_jax.models.geglu_gemm import swizzled, whole_tiles
+from ravel_jax.models.geglu_gemm import padding, swizzled
 
 Array = jax.Array
 
@@ -88,7 +88,7 @@ def _kernel(
 ):
     """q_gmem, out_gmem [B, R, H] (R >= 64 query rows, token-major: T * N, then padding);
     k_gmem, v_gmem [B, S', H] (S' >= block_kv: `keys` real keys, then padding), R and S'
-    multiples of 8 (`_padding`); row_ok_gmem [B, R] and key_ok_gmem [B, S'] float32, 1 where the
+    multiples of 8 (`geglu_gemm.padding`); row_ok_gmem [B, R] and key_ok_gmem [B, S'] float32, 1 where the
     row's (key's) token is valid. `registers`: see `prefix_attention`."""
     (q_smem, k_smem, v_smem, *p_smem), (k_ready, v_ready, q_ready), (k_free, v_free) = scoped
     block_kv, stages = tiling.block_kv, tiling.stages
@@ -288,12 +288,6 @@ def _pipelined_steps(q_tile, keys_of, v_smem, key_validity, probabilities, barri
     return result
 
 
-def _padding(count: int, block: int) -> int:
-    """How many rows (keys) to add to `count` for blocks of `block`: up to one block, else up
-    to a multiple of `geglu_gemm.TILE_ROWS` (see the module's docstring)."""
-    return max(block, whole_tiles(count)) - count
-
-
 def prefix_attention(
     q: Array, k: Array, v: Array, valid: Array, *, tiling: Tiling = Tiling(), registers: bool = True
 ) -> Array:
@@ -324,10 +318,10 @@ def prefix_attention(
     keys = valid.astype(jnp.float32)
     q_rows = q.reshape(b, t * n, h)
     k_rows, v_rows = k.reshape(b, t, h), v.reshape(b, t, h)
-    if (row_pad := _padding(t * n, BLOCK_ROWS)) > 0:  # zero rows, dropped below
+    if (row_pad := padding(t * n, BLOCK_ROWS)) > 0:  # zero rows, dropped below
         q_rows = jnp.pad(q_rows, ((0, 0), (0, row_pad), (0, 0)))
         rows = jnp.pad(rows, ((0, 0), (0, row_pad)))
-    if (key_pad := _padding(t, block_kv)) > 0:  # keys the kernel leaves out
+    if (key_pad := padding(t, block_kv)) > 0:  # keys the kernel leaves out
         pad = ((0, 0), (0, key_pad), (0, 0))
         k_rows, v_rows, keys = jnp.pad(k_rows, pad), jnp.pad(v_rows, pad), jnp.pad(keys, pad[:2])
     total_rows = q_rows.shape[1]

@@ -31,7 +31,6 @@ from flax import nnx
 
 from ravel_jax.models.geglu_gemm import Tiling, interleave_gate_up
 from ravel_jax.models import prefix_attention
-from ravel_jax.models.prefix_attention import Tiling as PrefixTiling
 
 
 class Weight(nnx.Module):
@@ -152,7 +151,7 @@ def use_geglu_kernel(model, tiling: Tiling = Tiling()) -> Any:
     return model
 
 
-def use_prefix_attention(model, tiling: PrefixTiling | None = None) -> Any:
+def use_prefix_attention(model, tiling: prefix_attention.Tiling | None = None) -> Any:
     """Runs the prefill's attention (calls without a cache over a `gemma.PrefixMask`) as one
     Mosaic GPU kernel (`ravel_jax.models.prefix_attention`; Hopper GPUs) with `tiling`
     (`prefix_attention.TILING` where None), in place; returns the model. The VLM needs one KV
