@@ -43,7 +43,7 @@ from flax import nnx
 from report import markdown_table, provenance, publish
 
 from ravel_jax.config import Pi0Config
-from ravel_jax.models import grid_dependency, prefix_attention, spare_products
+from ravel_jax.models import geglu_gemm, grid_dependency, prefix_attention, spare_products
 from ravel_jax.models.decode_gemms import LAYER_TILINGS, parse_layer_tilings
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.observation import Observation
@@ -95,7 +95,7 @@ def benchmark_model_config(horizon: int, text_tokens: int, small: bool) -> Pi0Co
 
 def add_kernel_arguments(parser: argparse.ArgumentParser) -> None:
     """The kernels' settings that benchmarks try: --layer-tilings, --early-release,
-    --spare-tiles and --prefix-tiling."""
+    --spare-tiles, --prefix-tiling and --geglu-tiling."""
     parser.add_argument(
         "--layer-tilings", default="",
         help="pallas_layers' product tilings to use instead of decode_gemms.LAYER_TILINGS', e.g. "
@@ -116,6 +116,11 @@ def add_kernel_arguments(parser: argparse.ArgumentParser) -> None:
         help="the prefill attention kernel's tiling under --prefill-attention mosaic, KxS[wW][u] "
         "(ravel_jax.models.prefix_attention.Tiling.parse), e.g. 64x3",
     )
+    parser.add_argument(
+        "--geglu-tiling", default="",
+        help="the prefill's GeGLU kernel's tiling under --prefill-gemms cublas_geglu, BxDxS[wW][cC] "
+        "(ravel_jax.models.geglu_gemm.Tiling.parse; one program per SM), e.g. 64x64x4c2",
+    )
 
 
 def setup_label(layout: str, attention: str, kernels_label: str) -> str:
@@ -126,7 +131,8 @@ def setup_label(layout: str, attention: str, kernels_label: str) -> str:
 def apply_kernel_arguments(args: argparse.Namespace) -> str:
     """Puts `add_kernel_arguments`' settings where the kernels read them when they are traced
     (decode_gemms.LAYER_TILINGS, grid_dependency.EARLY_RELEASE, spare_products' tiles,
-    prefix_attention.TILING); returns a label for the tables, "" where none are given."""
+    prefix_attention.TILING, geglu_gemm.TILING); returns a label for the tables, "" where none
+    are given."""
     tilings = parse_layer_tilings(args.layer_tilings)
     LAYER_TILINGS.update(tilings)
     grid_dependency.EARLY_RELEASE = args.early_release
@@ -136,10 +142,15 @@ def apply_kernel_arguments(args: argparse.Namespace) -> str:
         if getattr(args, "prefill_attention", None) != "mosaic":
             raise SystemExit("--prefix-tiling is the kernel's: it needs --prefill-attention mosaic")
         prefix_attention.TILING = prefix_attention.Tiling.parse(args.prefix_tiling)
+    if args.geglu_tiling:
+        if getattr(args, "prefill_gemms", None) != "cublas_geglu":
+            raise SystemExit("--geglu-tiling is the kernel's: it needs --prefill-gemms cublas_geglu")
+        geglu_gemm.TILING = geglu_gemm.Tiling.parse(args.geglu_tiling)
     parts = [
         f"tilings {args.layer_tilings}" if tilings else "", "early release" if args.early_release else "",
         f"spare tiles {args.spare_tiles}" if args.spare_tiles else "",
         f"prefix tiling {args.prefix_tiling}" if args.prefix_tiling else "",
+        f"GeGLU tiling {args.geglu_tiling}" if args.geglu_tiling else "",
     ]
     return ", ".join(filter(None, parts))
 

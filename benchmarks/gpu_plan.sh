@@ -37,19 +37,21 @@
 # GeGLU: outputs compared (also a padded batch and float32 weights), rows in turns, the profile
 # (about 450 s). Part D: the prefill's attention as one Mosaic GPU kernel against XLA's, rows in
 # turns (about 330 s). Part PA: that kernel's tilings alone and in the prefill (about 550 s).
+# Part GC: the GeGLU kernel's programs in clusters of 2 sharing x tiles, alone and in the
+# prefill (about 550 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|GC|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|GC|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|GC|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -419,6 +421,24 @@ case $part in
             done
         done
         ;;
+    GC)  # the GeGLU kernel's programs in clusters of 2 that share their x tiles by TMA multicast:
+        # a 256 x 128 tile of 64-deep steps reads 48 KB from L2 for 4.2 MFLOP (about 1.5 GB a
+        # layer), a cluster of 2 reads 32 KB a step. The kernel alone against cuBLAS and XLA's
+        # GeGLU over tilings, then encode_context and prefill + 10 steps under the kernel alone
+        # and in clusters, in turns over two rounds (about 550 s; the first, cold step has 200 s)
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step kernel 150 bench_geglu_gemm.py --tilings 64x64x4,64x64x4c2,64x64x3c2,64x64x4c2p128,64x128x2c2 \
+            --repeats 100 --results "$out/kernel.md"
+        limit=200
+        for round in 1 2; do
+            for tiling in 64x64x4 64x64x4c2; do
+                step "geglu_$tiling" $limit bench_rolling.py --layout serving --attention pallas_layers \
+                    --prefill-gemms cublas_geglu --geglu-tiling "$tiling" --prefill-repeats 30 \
+                    --rows encode_context,sync_full_10 --label "round $round" --results "$out/geglu.md"
+                limit=110
+            done
+        done
+        ;;
     U)  # the step's dispatch (0.11 to 0.46 ms on the H100s so far): its 58 argument leaves, or
         # the 139 kernels of its CUDA graph? And how much of its P95 is the host's?
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
@@ -435,7 +455,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, D, E, F, G, H, I, J, K, L, M, N, O, P, PA, Q, T, U, V, X or Y, got $part" >&2
+        echo "part must be A, B, C, D, E, F, G, GC, H, I, J, K, L, M, N, O, P, PA, Q, T, U, V, X or Y, got $part" >&2
         exit 2
         ;;
 esac

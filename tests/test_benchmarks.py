@@ -85,7 +85,7 @@ def test_plan_passes_only_flags_its_scripts_take():
     assert scripts == {
         "bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py",
         "bench_decode_attention.py", "bench_decode_gemms.py", "bench_dispatch.py", "bench_prefill_graphs.py",
-        "bench_streams.py", "compare_prefill.py", "bench_prefix_attention.py",
+        "bench_streams.py", "compare_prefill.py", "bench_prefix_attention.py", "bench_geglu_gemm.py",
     }
     helps = {script: run_script(script, "--help").stdout for script in scripts}
     # rolling_variants hands the flags it does not take to bench_rolling.
@@ -269,6 +269,21 @@ def test_bench_prefix_attention_checks_each_tiling_then_reports_ratios(tmp_path)
     assert table[0]["ratio to xla"] == "1.000" and float(table[0]["error"]) == openpi_error
     for row in table[1:]:
         assert 0 < float(row["error"]) <= 1.25 * openpi_error  # bf16 rounding, not a lost block
+
+
+def test_bench_geglu_gemm_checks_each_tiling_then_reports_ratios(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    run_script(
+        "bench_geglu_gemm.py", "--tokens", "300", "--width", "128", "--ffw", "256", "--layers", "2",
+        "--repeats", "1", "--tilings", "64x64x4,64x64x4c2", "--interpret", "--results", str(results),
+    )
+    (table,) = tables(results.read_text())
+    assert [row["variant"] for row in table] == ["cublas", "kernel_64x64x4", "kernel_64x64x4c2"]
+    cublas_error = float(table[0]["error"])
+    assert table[0]["ratio to cublas"] == "1.000" and 0 < cublas_error < 0.1
+    for row in table[1:]:
+        assert 0 < float(row["error"]) <= 1.25 * cublas_error  # bf16 rounding, not a lost block
+        assert row["GPU us per layer"] == ""  # no GPU here
 
 
 def test_bench_decode_gemms_checks_each_kernel_then_reports_ratios(tmp_path):

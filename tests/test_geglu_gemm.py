@@ -12,6 +12,7 @@ from jax.experimental.pallas import mosaic_gpu as plgpu
 from test_rolling import random_observation
 
 from ravel_jax.config import GemmaConfig, fixture_config
+from ravel_jax.models import geglu_gemm as geglu_gemm_module
 from ravel_jax.models.geglu_gemm import Tiling, geglu_gemm, interleave_gate_up, split_interleaved, tiling_for
 from ravel_jax.models.gemma import FeedForward
 from ravel_jax.models.serving import to_serving_layout, use_geglu_kernel
@@ -82,6 +83,19 @@ def test_geglu_gemm_names_the_shapes_it_cannot_take():
         geglu_gemm(x, jnp.zeros((2, 128, 96), jnp.bfloat16), 0)
     with pytest.raises(ValueError, match="depth 64"):
         geglu_gemm(jnp.zeros((5, 96), jnp.bfloat16), jnp.zeros((2, 96, 256), jnp.bfloat16), 0)
+    with pytest.raises(ValueError, match="clusters of 2 need F = 64 a multiple of 2 blocks of 64"):
+        geglu_gemm(x, jnp.zeros((2, 128, 128), jnp.bfloat16), 0, tiling=Tiling(cluster=2))
+    with pytest.raises(ValueError, match="and 3 programs a multiple of 2"):
+        geglu_gemm(x, jnp.zeros((2, 128, 256), jnp.bfloat16), 0, tiling=Tiling(programs=3, cluster=2))
+
+
+def test_tilings_parse_from_their_names():
+    assert Tiling.parse("64x64x4") == Tiling()
+    assert Tiling.parse("64x64x4c2") == Tiling(cluster=2)
+    assert Tiling.parse("128x32x3w1c2p66") == Tiling(128, 32, 3, warpgroups=1, programs=66, cluster=2)
+    assert Tiling.parse("64x64x4p0") == Tiling(programs=0)
+    with pytest.raises(ValueError, match=r"'64x4' is not BxDxS\[wW\]\[cC\]\[pP\]"):
+        Tiling.parse("64x4")
 
 
 def test_policy_runs_one_persistent_program_per_sm_of_its_gpu(model, monkeypatch):
@@ -90,6 +104,12 @@ def test_policy_runs_one_persistent_program_per_sm_of_its_gpu(model, monkeypatch
 
     assert tiling_for(H100Pcie()) == Tiling(programs=114)
     assert tiling_for(jax.devices("cpu")[0]) == Tiling()  # no SM count: the default's 132
+    class OddSms(H100Pcie):
+        core_count = 113
+
+    monkeypatch.setattr(geglu_gemm_module, "TILING", Tiling(cluster=2))
+    assert tiling_for(OddSms()) == Tiling(programs=112, cluster=2)  # whole clusters of 2
+    monkeypatch.setattr(geglu_gemm_module, "TILING", Tiling())
     monkeypatch.setattr(jax, "devices", lambda *_: [H100Pcie()])
     policy = RollingPolicy(model, RollingConfig(10, 1), "serving", prefill_gemms="cublas_geglu")
     assert policy.merge(policy.params).PaliGemma.llm.layers.mlp.geglu_tiling == Tiling(programs=114)
@@ -152,6 +172,8 @@ def _bf16_unit(values: np.ndarray) -> np.ndarray:
         (300, Tiling(programs=3)),  # persistent programs; padded to 304 rows, the last tile at 48
         (300, Tiling(programs=0)),  # one program per tile
         (100, Tiling(programs=2)),  # fewer rows than a tile: padded with zero rows
+        (300, Tiling(programs=4, cluster=2)),  # clusters of 2 sharing x tiles, persistent
+        (300, Tiling(programs=0, cluster=2)),  # clusters of 2, one program per tile
     ],
 )
 def test_kernel_is_the_gemm_and_geglu_within_one_bf16_unit(rows, tiling):
@@ -176,15 +198,17 @@ def test_kernel_is_the_gemm_and_geglu_within_one_bf16_unit(rows, tiling):
     assert np.mean(difference == 0) > 0.99
 
 
-@pytest.mark.parametrize("rows", [968, 969, 300])
-def test_the_kernel_lowers_for_hopper_at_pi05_width(rows):
+@pytest.mark.parametrize(
+    "rows, tiling", [(968, Tiling()), (969, Tiling()), (300, Tiling()), (968, Tiling(cluster=2)), (969, Tiling(cluster=2))]
+)
+def test_the_kernel_lowers_for_hopper_at_pi05_width(rows, tiling):
     """The kernel lowered for CUDA on the CPU (Mosaic GPU's layout inference and shared-memory
     budget) for pi0.5's prefill of 968 tokens and for row counts that are not a multiple of 8,
-    which failed layout inference before the rows were padded to one."""
+    which failed layout inference before the rows were padded to one, alone and in clusters."""
     x = jax.ShapeDtypeStruct((rows, 2048), jnp.bfloat16)
     stack = jax.ShapeDtypeStruct((18, 2048, 32768), jnp.bfloat16)
-    lowered = jax.jit(lambda x, stack: geglu_gemm(x, stack, 3)).trace(x, stack).lower(lowering_platforms=("cuda",))
-    assert "mosaic_gpu" in lowered.as_text()
+    lowered = jax.jit(lambda x, stack: geglu_gemm(x, stack, 3, tiling=tiling)).trace(x, stack)
+    assert "mosaic_gpu" in lowered.lower(lowering_platforms=("cuda",)).as_text()
 
 
 def test_kernel_path_gives_a_float32_stack_the_bfloat16_stacks_values():

@@ -13,6 +13,11 @@ Kernel: `programs` persistent programs (CTAs), each looping over output tiles of
 programs running together read each weight block from HBM once). In each program a memory
 warpgroup streams x and weight tiles into shared memory through TMA, `stages` steps ahead, and
 the compute warpgroups (128 rows each) run warpgroup MMAs into float32 accumulators [128, 2b].
+Programs run in clusters of `cluster` (Hopper's thread-block clusters) whose tiles share rows
+and take neighbouring column blocks: each x tile is read from L2 once for the cluster and
+multicast into every program's shared memory. A 256 x 128 tile of 64-deep steps reads 48 KB
+from L2 for 4.2 MFLOP, so 132 programs at the tensor cores' rate would need about 11 TB/s of L2,
+more than it gives; a cluster of 2 reads 32 KB a step.
 The epilogue rounds gate and up to x's dtype (what the GEMM would have written), applies GeGLU
 in float32, and stores the tile through shared memory with TMA while the next tile starts.
 
@@ -27,6 +32,7 @@ and the activation's rounding (at most one bf16 unit on an H100).
 from __future__ import annotations
 
 import functools
+import re
 from typing import NamedTuple
 
 import jax
@@ -43,8 +49,9 @@ GELU_C = 0.7978845608028654  # sqrt(2 / pi)
 
 class Tiling(NamedTuple):
     """`block` output columns per program (its accumulators hold 2 * block: gate, then up),
-    `depth` of x's columns per pipeline step, `stages` steps in flight, and `warpgroups`
-    compute warpgroups of 128 rows each per program."""
+    `depth` of x's columns per pipeline step, `stages` steps in flight, `warpgroups`
+    compute warpgroups of 128 rows each per program, and `cluster` programs per thread-block
+    cluster sharing their x tiles (1: none shared)."""
 
     block: int = 64
     depth: int = 64
@@ -54,16 +61,40 @@ class Tiling(NamedTuple):
     # 132, an H100 SXM's or H200's SMs, was 0.85x cuBLAS and GeGLU on an H100, where one
     # program per tile was 1.12x (benchmarks/RESULTS.md). `tiling_for` sets the device's count.
     programs: int = 132
+    cluster: int = 1
+
+    @classmethod
+    def parse(cls, text: str) -> Tiling:
+        """'BxDxS[wW][cC][pP]': block B, depth D, S stages, W compute warpgroups (2), clusters of C
+        (1) and P programs (Tiling()'s 132 where left out; 0: one per tile); '64x64x4c2' is
+        Tiling(64, 64, 4, cluster=2)."""
+        match = re.fullmatch(r"(\d+)x(\d+)x(\d+)(?:w(\d+))?(?:c(\d+))?(?:p(\d+))?", text)
+        if match is None:
+            raise ValueError(f"GeGLU kernel tiling {text!r} is not BxDxS[wW][cC][pP] (e.g. 64x64x4, 64x64x4c2)")
+        block, depth, stages, warpgroups, cluster, programs = match.groups()
+        default = cls()
+        return cls(
+            int(block), int(depth), int(stages), int(warpgroups or default.warpgroups),
+            default.programs if programs is None else int(programs), int(cluster or default.cluster),
+        )
+
+
+# The tiling `tiling_for` gives a device, less its program count (the benchmarks' --geglu-tiling
+# sets another before they build their policies).
+TILING = Tiling()
 
 
 def tiling_for(device) -> Tiling:
-    """Tiling() with one persistent program per SM of `device` (`core_count`: 132 on an H100
+    """TILING with one persistent program per SM of `device` (`core_count`: 132 on an H100
     SXM or H200, 114 on an H100 PCIe, 78 on an H20). With more programs than SMs the extra ones
     would start only as others finish and then run their share of tiles alone, about twice the
     kernel's time. A device that reports no SM count (the CPU, where the kernel runs only
-    interpreted) gets Tiling()'s."""
+    interpreted), or a TILING of one program per tile, keeps TILING's. The count is rounded
+    down to whole clusters of TILING.cluster."""
     count = getattr(device, "core_count", None)
-    return Tiling(programs=count) if count else Tiling()
+    if not count or not TILING.programs:
+        return TILING
+    return TILING._replace(programs=count - count % TILING.cluster)
 
 
 def interleave_gate_up(gate_up: Array, block: int) -> Array:
@@ -102,7 +133,7 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
     """layer_gmem [1] int32; x_gmem [M, D]; stack_gmem [L, D, 2F], interleaved; out_gmem
     [M, F]; out_smem [wg, 128, block]."""
     w_gmem = stack_gmem.at[layer_gmem[0]]
-    block, depth = tiling.block, tiling.depth
+    block, depth, cluster = tiling.block, tiling.depth, tiling.cluster
     rows = tiling.warpgroups * WARPGROUP_ROWS
     steps = x_gmem.shape[1] // depth
     transforms = swizzled(depth, x_gmem.dtype)
@@ -113,7 +144,10 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
             grid=(steps,),
             memory_registers=40,
             in_specs=[
-                plgpu.BlockSpec((rows, depth), lambda k: (0, k), transforms=transforms, memory_space=plgpu.SMEM),
+                plgpu.BlockSpec(
+                    (rows, depth), lambda k: (0, k), transforms=transforms, memory_space=plgpu.SMEM,
+                    collective_axes=("cluster",) if cluster > 1 else (),
+                ),
                 plgpu.BlockSpec((depth, 2 * block), lambda k: (k, 0), transforms=transforms, memory_space=plgpu.SMEM),
             ],
             wg_axis="wg",
@@ -158,8 +192,12 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
             allocations=allocations,
         )
 
+    # A cluster's programs take the same rows and neighbouring column blocks.
+    def column_block(n_of_cluster):
+        return n_of_cluster * cluster + lax.axis_index("cluster")
+
     if not tiling.programs:
-        tile(lax.axis_index("m"), lax.axis_index("n"))
+        tile(lax.axis_index("m"), column_block(lax.axis_index("n")))
     else:
         ignore = lambda *_, **__: None  # noqa: E731
         # The pipeline's buffers, allocated once for all of a program's tiles.
@@ -171,10 +209,12 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
         def _(allocations):
             # Consecutive tiles share weight columns (rows vary fastest): programs working at
             # the same time read each weight block from HBM once for all row tiles.
-            @plgpu.nd_loop((out_gmem.shape[1] // block, pl.cdiv(x_gmem.shape[0], rows)), collective_axes="sm")
+            @plgpu.nd_loop(
+                (out_gmem.shape[1] // (block * cluster), pl.cdiv(x_gmem.shape[0], rows)), collective_axes="sm"
+            )
             def _(info):
                 n, m = info.index
-                tile(m, n, allocations)
+                tile(m, column_block(n), allocations)
 
     plgpu.wait_smem_to_gmem(0, wait_read_only=True)
 
@@ -194,6 +234,12 @@ def geglu_gemm(x: Array, stack: Array, layer: Array | int, *, tiling: Tiling = T
         )
     if d % tiling.depth:
         raise ValueError(f"geglu_gemm: D = {d} is not a multiple of the tiling's depth {tiling.depth}")
+    cluster = tiling.cluster
+    if cluster < 1 or (width // 2) % (tiling.block * cluster) or (tiling.programs % cluster):
+        raise ValueError(
+            f"geglu_gemm: clusters of {cluster} need F = {width // 2} a multiple of {cluster} blocks of "
+            f"{tiling.block} and {tiling.programs} programs a multiple of {cluster}"
+        )
     tile_rows = tiling.warpgroups * WARPGROUP_ROWS
     # Zero rows (`padding`), whose activations (zeros) are dropped.
     rows = jnp.pad(x.astype(stack.dtype), ((0, padding(m, tile_rows)), (0, 0)))
@@ -207,8 +253,13 @@ def geglu_gemm(x: Array, stack: Array, layer: Array | int, *, tiling: Tiling = T
                 transforms=swizzled(tiling.block, stack.dtype),
             )
         ],
-        grid=(tiling.programs,) if tiling.programs else (pl.cdiv(rows.shape[0], tile_rows), f // tiling.block),
+        grid=(
+            (tiling.programs // cluster,) if tiling.programs
+            else (pl.cdiv(rows.shape[0], tile_rows), f // (tiling.block * cluster))
+        ),
         grid_names=("sm",) if tiling.programs else ("m", "n"),
+        cluster=(cluster,),
+        cluster_names=("cluster",),
         num_threads=tiling.warpgroups + 1,
         thread_name="wg",
         compiler_params=plgpu.CompilerParams(lowering_semantics=plgpu.LoweringSemantics.Warpgroup),
