@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from bench_decode_attention import timed
-from bench_decode_gemms import every_layer, gpu_us_per_call
+from bench_decode_gemms import gpu_us_per_call
 from jax.experimental.pallas import mosaic_gpu as plgpu
 from report import markdown_table, provenance, publish
 
@@ -47,13 +47,23 @@ def inputs(tokens: int, width: int, ffw: int, layers: int, seed: int = 0):
     return x, stack
 
 
-def cublas_layer(x, stack, layer: int):
-    gate, up = jnp.split(jnp.dot(x, stack[layer]), 2, axis=-1)
-    return jax.nn.gelu(gate, approximate=True) * up
+def cublas_layer(x, stack, layer):
+    """The serving prefill's `cublas` MLP input, as gemma.FeedForward computes it over a
+    [1, T, D] prefix (XLA runs cuBLAS on the layer's address in the stack; over [T, D] it fuses
+    the GELU into cuBLAS's epilogue, writes the product twice and copies the layer out first)."""
+    product = jnp.dot(x[None], jax.lax.dynamic_index_in_dim(stack, layer, keepdims=False))
+    gate, up = jnp.split(product, 2, axis=-1)
+    return (jax.nn.gelu(gate, approximate=True) * up)[0]
 
 
-def kernel_layer(x, stack, layer: int, *, tiling: Tiling):
+def kernel_layer(x, stack, layer, *, tiling: Tiling):
     return geglu_gemm(x, stack, layer, tiling=tiling)
+
+
+def every_layer(layer_fn, layers: int, **jit_options):
+    """jit (with `jit_options`) of x, stack -> the outputs [T, F] of layers 0..L-1, each layer
+    read in place by its index as the prefill's unrolled layers read theirs."""
+    return jax.jit(lambda x, stack: tuple(layer_fn(x, stack, jnp.int32(i)) for i in range(layers)), **jit_options)
 
 
 def main(argv=None) -> None:
