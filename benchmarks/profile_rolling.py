@@ -7,8 +7,9 @@ without it, which slows the host), GPU busy time (the union of kernel intervals)
 number of kernels, the kernels that take the most time, the GPU's idle gaps by the kernel they
 precede, and the host's events that take the most time. Busy time well below wall time means
 launch gaps: the host events say where the host's share goes, the idle gaps within the span
-which kernel boundaries cost the GPU. Many kernels with small durations mean
-launch-latency-bound; a few long GEMMs mean bandwidth-bound.
+which kernel boundaries cost the GPU, and (on a GPU) the time from each call's start to its
+first kernel and from its last kernel to its result, where the wall exceeds the span. Many
+kernels with small durations mean launch-latency-bound; a few long GEMMs mean bandwidth-bound.
 """
 
 from __future__ import annotations
@@ -117,6 +118,27 @@ def kernel_gaps(events: list[dict], calls: int) -> tuple[float, list[tuple[str, 
     return span / calls, per_name(gaps)
 
 
+CALL_ANNOTATION = "profiled call"  # the host's span of each timed call's dispatch in the trace
+
+
+def call_latencies(kernels: list[dict], calls: list[dict], walls_ms: list[float]) -> tuple[float, float]:
+    """Medians over the calls, in us, of the time from each call's start (`calls`: its
+    CALL_ANNOTATION events) to its first kernel's start, and from its last kernel's end to its
+    result being ready (`walls_ms`: each call's wall time). The kernels are cut into one run
+    per call as `kernel_gaps` cuts them."""
+    ordered = sorted(kernels, key=lambda e: e["ts"])
+    starts = sorted(e["ts"] for e in calls)
+    if len(starts) != len(walls_ms) or not starts or len(ordered) % len(starts):
+        raise ValueError(f"{len(ordered)} kernel events, {len(starts)} calls and {len(walls_ms)} wall times do not match")
+    per_call = len(ordered) // len(starts)
+    to_first, after_last = [], []
+    for i, (start, wall) in enumerate(zip(starts, walls_ms, strict=True)):
+        run = ordered[i * per_call : (i + 1) * per_call]
+        to_first.append(run[0]["ts"] - start)
+        after_last.append(start + wall * 1e3 - max(e["ts"] + e["dur"] for e in run))
+    return statistics.median(to_first), statistics.median(after_last)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20)
@@ -161,16 +183,20 @@ def main(argv=None) -> None:
         with open(args.hlo, "w") as f:
             f.write(fn.lower(*fn_args()).compile().as_text())
 
-    def timed_calls() -> tuple[float, float, object]:
-        """Medians (ms) of the wall time and the host dispatch of `args.steps` calls, and the
-        last call's result."""
-        dispatches, walls, out = dispatch_and_wall(call, args.steps, drop_outputs=args.drop_outputs)
-        return statistics.median(walls), statistics.median(dispatches), out
+    def annotated_call():
+        with jax.profiler.TraceAnnotation(CALL_ANNOTATION):
+            return call()
 
-    bare_wall, bare_dispatch, _ = timed_calls()
+    def timed_calls() -> tuple[float, float, object, list[float]]:
+        """Medians (ms) of the wall time and the host dispatch of `args.steps` calls, the last
+        call's result, and every call's wall time."""
+        dispatches, walls, out = dispatch_and_wall(annotated_call, args.steps, drop_outputs=args.drop_outputs)
+        return statistics.median(walls), statistics.median(dispatches), out, walls
+
+    bare_wall, bare_dispatch, _, _ = timed_calls()
     trace_dir = tempfile.mkdtemp()
     with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
-        wall, dispatch, out = timed_calls()
+        wall, dispatch, out, walls = timed_calls()
     # The same calls from the same seeds give the same result under any flags that leave the
     # computation as it is (the kernels add in a fixed order): a check on flag variants.
     checksum = sum(float(jnp.sum(jnp.abs(leaf.astype(jnp.float32)))) for leaf in jax.tree.leaves(out))
@@ -185,6 +211,15 @@ def main(argv=None) -> None:
     top = per_name(events)[: args.top]
     host_top = per_name(host_events(trace))[: args.top]
     span, gaps = kernel_gaps(events, steps) if events else (0.0, [])
+    # Where the wall exceeds the GPU's span: before its first kernel, and after its last.
+    latencies = []
+    if events:
+        calls = [e for e in host_events(trace) if e["name"] == CALL_ANNOTATION]
+        to_first, after_last = call_latencies(events, calls, walls)
+        latencies = [
+            ["the call's start to its first kernel's, ms (median)", f"{to_first / 1e3:.3f}"],
+            ["its last kernel's end to its result being ready, ms (median)", f"{after_last / 1e3:.3f}"],
+        ]
     publish(
         f"{args.function} profile, {size_label(args.small)} "
         + setup_label(args.layout, args.attention, ", ".join(filter(None, [prefill, kernels_label]))),
@@ -202,6 +237,7 @@ def main(argv=None) -> None:
                     ["GPU busy ms", f"{busy_time_us(events) / steps / 1e3:.3f}"],
                     ["GPU span ms (first kernel's start to last kernel's end)", f"{span / 1e3:.3f}"],
                     ["GPU idle ms within the span", f"{sum(dur for _, _, dur in gaps) / steps / 1e3:.3f}"],
+                    *latencies,
                     ["kernels", f"{len(events) / steps:.0f}"],
                     ["mean kernel us", f"{sum(e['dur'] for e in events) / max(len(events), 1):.2f}"],
                 ],

@@ -226,6 +226,21 @@ def test_bench_dispatch_times_the_step_beside_calls_of_its_leaves_and_of_many_ke
     assert all(0 < float(row["dispatch ms"]) <= float(row["wall ms"]) for row in table)
 
 
+def test_profile_call_latencies_time_each_call_to_its_first_kernel_and_from_its_last():
+    from profile_rolling import CALL_ANNOTATION, call_latencies
+
+    def kernels(t0, first, last):  # a call's two kernels, [t0 + first, +5) and [.., t0 + last)
+        return [{"name": "a", "ts": t0 + first, "dur": 5.0}, {"name": "b", "ts": t0 + last - 3, "dur": 3.0}]
+
+    calls = [{"name": CALL_ANNOTATION, "ts": t0} for t0 in (1000.0, 0.0, 2000.0)]
+    events = kernels(0.0, 100, 500) + kernels(2000.0, 300, 800) + kernels(1000.0, 200, 600)
+    # walls 0.6, 0.7 and 1.0 ms: 100, 100 and 200 us after the last kernels' ends
+    to_first, after_last = call_latencies(events, calls, [0.6, 0.7, 1.0])
+    assert (to_first, after_last) == (200.0, 100.0)
+    with pytest.raises(ValueError, match="6 kernel events, 3 calls and 2 wall times do not match"):
+        call_latencies(events, calls, [0.6, 0.7])
+
+
 def test_profile_kernel_gaps_charge_each_idle_gap_to_the_kernel_after_it():
     from profile_rolling import kernel_gaps
 
