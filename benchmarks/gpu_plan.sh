@@ -405,10 +405,11 @@ case $part in
     PA)  # the prefill's attention kernel over tilings: 3 stages fit since the key validity comes
         # from global memory (2 stages left each step about one step's time to land its keys and
         # values). The kernel alone against XLA's einsums, then encode_context and prefill + 10
-        # steps under xla and two tilings, in turns over two rounds (about 500 s; cold, the first
-        # prefill step compiles without a cache, so it has 200 s: part D's 110 s cut it off)
+        # steps under xla and two tilings, in turns over two rounds (about 450 s; cold, the first
+        # prefill step compiles without a cache, so it has 200 s: part D's 110 s cut it off; at
+        # 18d4af1 on an H200 the kernel step's 100 s ended after its first three variants)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step kernel 100 bench_prefix_attention.py --tilings 64x2,64x3,64x2w2,64x3u --repeats 200 \
+        step kernel 170 bench_prefix_attention.py --tilings 64x2,64x3,64x2w2,64x3u --repeats 200 \
             --results "$out/kernel.md"
         for round in 1 2; do
             step xla $((round==1?200:110)) bench_rolling.py --layout serving --attention pallas_layers \
