@@ -18,8 +18,11 @@ timed as the step is, each call's outputs freed before the next:
 
 A second table gives the step's tails over its step_params (P50, P95, P99, max of
 --tail-repeats calls) of dispatch and wall time: as started, with Python's garbage collector
-stopped (`gc.disable`), and with it stopped and the calling thread pinned to one CPU, to tell
-how much of a slow call is the host's and what of the host's.
+stopped (`gc.disable`), with it stopped and the calling thread pinned to one CPU, and with the
+result waited for by polling `is_ready()` instead of blocking in `block_until_ready` (a thread
+woken when the result lands may wake late: on an H200 the step's result was ready 0.2 ms after
+its last kernel, under the profiler), to tell how much of a slow call is the host's and what
+of the host's.
 
   python benchmarks/bench_dispatch.py --attention pallas_layers --results benchmarks/RESULTS.md
 """
@@ -54,12 +57,20 @@ def matmul_chain(n: int):
     return jax.jit(chain)
 
 
-def timed(call, repeats: int) -> tuple[list[float], list[float]]:
-    """Milliseconds of the host's dispatch and of the wall time of `repeats` calls after 10 of
-    warm-up (`dispatch_and_wall`), each call's outputs freed before the next."""
-    dispatch_and_wall(call, 10)
-    dispatches, walls, _ = dispatch_and_wall(call, repeats)
+def timed(call, repeats: int, wait=jax.block_until_ready) -> tuple[list[float], list[float]]:
+    """Milliseconds of the host's dispatch and of the wall time (until `wait` returns) of
+    `repeats` calls after 10 of warm-up (`dispatch_and_wall`), each call's outputs freed before
+    the next."""
+    dispatch_and_wall(call, 10, wait=wait)
+    dispatches, walls, _ = dispatch_and_wall(call, repeats, wait=wait)
     return dispatches, walls
+
+
+def poll_until_ready(out) -> None:
+    """Waits for every array of `out` by polling `is_ready()`, never blocking."""
+    leaves = jax.tree.leaves(out)
+    while not all(leaf.is_ready() for leaf in leaves):
+        pass
 
 
 def tails(values: list[float]) -> list[str]:
@@ -119,16 +130,20 @@ def main(argv=None) -> None:
         print(f"{name}: dispatch {dispatch:.3f} ms, wall {wall:.3f} ms", flush=True)
     tail_rows = []
     cpus = os.sched_getaffinity(0)
-    hosts = [("as started", False, False), ("collector stopped", True, False),
-             ("collector stopped, pinned to one CPU", True, True)]
-    for host, stop_collector, pin in hosts:
+    blocked = jax.block_until_ready
+    hosts = [
+        ("as started", False, False, blocked), ("collector stopped", True, False, blocked),
+        ("collector stopped, pinned to one CPU", True, True, blocked),
+        ("as started, is_ready() polled", False, False, poll_until_ready),
+    ]
+    for host, stop_collector, pin, wait in hosts:
         if stop_collector:
             gc.collect()
             gc.disable()
         if pin:  # this thread only (jax's own threads keep theirs)
             os.sched_setaffinity(0, {min(cpus)})
         try:
-            dispatches, walls = timed(lambda: step(step_params), args.tail_repeats)
+            dispatches, walls = timed(lambda: step(step_params), args.tail_repeats, wait)
         finally:
             gc.enable()
             os.sched_setaffinity(0, cpus)

@@ -214,17 +214,19 @@ def timed(fn, repeats: int, warmup: int = 5) -> list[float]:
     return out
 
 
-def dispatch_and_wall(call, calls: int, *, drop_outputs: bool = True) -> tuple[list[float], list[float], object]:
+def dispatch_and_wall(
+    call, calls: int, *, drop_outputs: bool = True, wait=jax.block_until_ready
+) -> tuple[list[float], list[float], object]:
     """Milliseconds of the host's dispatch (`call()`'s return) and of the wall time (until its
-    result is ready) of `calls` calls, and the last call's result. With drop_outputs every other
-    call's outputs are freed before the next call (as a control loop that has copied its
-    actions out); without, each is held through the next."""
+    result is ready, `wait(result)` returning) of `calls` calls, and the last call's result.
+    With drop_outputs every other call's outputs are freed before the next call (as a control
+    loop that has copied its actions out); without, each is held through the next."""
     dispatches, walls, out = [], [], None
     for i in range(calls):
         start = time.perf_counter()
         out = call()
         dispatched = time.perf_counter()
-        jax.block_until_ready(out)
+        wait(out)
         done = time.perf_counter()
         dispatches.append((dispatched - start) * 1e3)
         walls.append((done - start) * 1e3)

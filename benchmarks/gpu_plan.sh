@@ -441,7 +441,9 @@ case $part in
         done
         ;;
     U)  # the step's dispatch (0.11 to 0.46 ms on the H100s so far): its 58 argument leaves, or
-        # the 139 kernels of its CUDA graph? And how much of its P95 is the host's?
+        # the 139 kernels of its CUDA graph? And how much of its P95 is the host's, and does
+        # polling is_ready() for the result beat blocking in block_until_ready (the step's result
+        # was ready 0.2 ms after its last kernel on an H200, under the profiler)?
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step dispatch 150 bench_dispatch.py --attention pallas_layers --chains 1,35,139 --repeats 300 \
             --results "$out/dispatch.md"

@@ -129,7 +129,9 @@ def call_latencies(kernels: list[dict], calls: list[dict], walls_ms: list[float]
     ordered = sorted(kernels, key=lambda e: e["ts"])
     starts = sorted(e["ts"] for e in calls)
     if len(starts) != len(walls_ms) or not starts or len(ordered) % len(starts):
-        raise ValueError(f"{len(ordered)} kernel events, {len(starts)} calls and {len(walls_ms)} wall times do not match")
+        raise ValueError(
+            f"{len(ordered)} kernel events, {len(starts)} calls and {len(walls_ms)} wall times do not match"
+        )
     per_call = len(ordered) // len(starts)
     to_first, after_last = [], []
     for i, (start, wall) in enumerate(zip(starts, walls_ms, strict=True)):

@@ -209,7 +209,9 @@ def test_bench_dispatch_times_the_step_beside_calls_of_its_leaves_and_of_many_ke
         "--tail-repeats", "20", "--results", str(results),
     )
     table, tail = tables(results.read_text())
-    assert [row["host"] for row in tail] == ["as started", "collector stopped", "collector stopped, pinned to one CPU"]
+    assert [row["host"] for row in tail] == [
+        "as started", "collector stopped", "collector stopped, pinned to one CPU", "as started, is_ready() polled"
+    ]
     for row in tail:
         assert 0 < float(row["dispatch P50"]) <= float(row["dispatch max"])
         assert float(row["dispatch P50"]) <= float(row["wall P50"]) <= float(row["wall P95"]) <= float(row["wall max"])

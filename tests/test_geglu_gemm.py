@@ -199,7 +199,8 @@ def test_kernel_is_the_gemm_and_geglu_within_one_bf16_unit(rows, tiling):
 
 
 @pytest.mark.parametrize(
-    "rows, tiling", [(968, Tiling()), (969, Tiling()), (300, Tiling()), (968, Tiling(cluster=2)), (969, Tiling(cluster=2))]
+    "rows, tiling",
+    [(968, Tiling()), (969, Tiling()), (300, Tiling()), (968, Tiling(cluster=2)), (969, Tiling(cluster=2))],
 )
 def test_the_kernel_lowers_for_hopper_at_pi05_width(rows, tiling):
     """The kernel lowered for CUDA on the CPU (Mosaic GPU's layout inference and shared-memory
