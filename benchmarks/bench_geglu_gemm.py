@@ -7,7 +7,8 @@ jit, each layer reading its slice of an 18-layer stack in place, as the prefill 
 layer's MLP feeds nothing that the KV cache keeps). `cublas` is gelu_tanh(x Wg) * (x Wu) as jnp
 ops over the [gate | up] stack, compiled as the prefill is (Triton GEMMs off:
 rolling.PREFILL_COMPILER_OPTIONS); `kernel_T` the kernel with tiling T (`geglu_gemm.Tiling.parse`,
-'BxDxS[wW][cC][pP]': c2 for clusters of 2 sharing x tiles) over the interleaved stack. Checked
+'BxDxS[wW][cC][dN][pP]': c2 for clusters of 2 sharing x tiles, d1 for one MMA left in flight)
+over the interleaved stack. Checked
 first: each variant's last layer against float32 products and GeGLU, its error at most
 ERROR_FACTOR times cublas's. Timed: the host clock around each call after warm-up, and on a GPU
 the kernels' own time in a profiler trace (per layer, TFLOP/s, and the ratio to cublas, all
@@ -69,7 +70,7 @@ def every_layer(layer_fn, layers: int, **jit_options):
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tilings", default="64x64x4,64x64x4c2",
-                        help="the kernel's tilings, BxDxS[wW][cC][pP] (Tiling.parse); the program count "
+                        help="the kernel's tilings, BxDxS[wW][cC][dN][pP] (Tiling.parse); the program count "
                         "where left out: one per SM of the device (tiling_for)")
     parser.add_argument("--repeats", type=int, default=100)
     parser.add_argument("--layers", type=int, default=LAYERS)

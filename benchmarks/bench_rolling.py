@@ -118,8 +118,8 @@ def add_kernel_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--geglu-tiling", default="",
-        help="the prefill's GeGLU kernel's tiling under --prefill-gemms cublas_geglu, BxDxS[wW][cC] "
-        "(ravel_jax.models.geglu_gemm.Tiling.parse; one program per SM), e.g. 64x64x4c2",
+        help="the prefill's GeGLU kernel's tiling under --prefill-gemms cublas_geglu, BxDxS[wW][cC][dN] "
+        "(ravel_jax.models.geglu_gemm.Tiling.parse; one program per SM), e.g. 64x64x4d1",
     )
 
 

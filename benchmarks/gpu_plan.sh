@@ -37,8 +37,8 @@
 # GeGLU: outputs compared (also a padded batch and float32 weights), rows in turns, the profile
 # (about 450 s). Part D: the prefill's attention as one Mosaic GPU kernel against XLA's, rows in
 # turns (about 330 s). Part PA: that kernel's tilings alone and in the prefill (about 550 s).
-# Part GC: the GeGLU kernel's programs in clusters of 2 sharing x tiles, alone and in the
-# prefill (about 550 s).
+# Part GC: the GeGLU kernel's tilings (clusters of 2 sharing x tiles, MMAs left in flight),
+# alone and in the prefill (about 550 s).
 # Parts B and C are issue 7's runtime tables.
 # Every step has its own time limit, so a lease cut short still returns the steps before it;
 # each appends its log to OUT_DIR/log.txt and its table to a part's file under OUT_DIR (the
@@ -422,17 +422,18 @@ case $part in
             done
         done
         ;;
-    GC)  # the GeGLU kernel's programs in clusters of 2 that share their x tiles by TMA multicast:
-        # a 256 x 128 tile of 64-deep steps reads 48 KB from L2 for 4.2 MFLOP (about 1.5 GB a
-        # layer), a cluster of 2 reads 32 KB a step. The kernel alone against cuBLAS and XLA's
-        # GeGLU over tilings, then encode_context and prefill + 10 steps under the kernel alone
-        # and in clusters, in turns over two rounds (about 550 s; the first, cold step has 200 s)
+    GC)  # the GeGLU kernel's tilings: at 6da572d and e80f002 clusters of 2 sharing x tiles by
+        # TMA multicast were 1.01x-1.03x its time (L2 is not its limit). Next, each compute
+        # warpgroup leaving one MMA in flight as it issues the next step's (d1; d0 waits for every
+        # step's). The kernel alone against cuBLAS and XLA's GeGLU over tilings, then
+        # encode_context and prefill + 10 steps under d0 and d1 in turns over two rounds (about
+        # 550 s; the first, cold step has 200 s)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step kernel 150 bench_geglu_gemm.py --tilings 64x64x4,64x64x4c2,64x64x3c2,64x64x4c2p128,64x128x2c2 \
+        step kernel 150 bench_geglu_gemm.py --tilings 64x64x4,64x64x4d1,64x64x3d1,64x64x4c2d1 \
             --repeats 100 --results "$out/kernel.md"
         limit=200
         for round in 1 2; do
-            for tiling in 64x64x4 64x64x4c2; do
+            for tiling in 64x64x4 64x64x4d1; do
                 step "geglu_$tiling" $limit bench_rolling.py --layout serving --attention pallas_layers \
                     --prefill-gemms cublas_geglu --geglu-tiling "$tiling" --prefill-repeats 30 \
                     --rows encode_context,sync_full_10 --label "round $round" --results "$out/geglu.md"

@@ -85,6 +85,8 @@ def test_geglu_gemm_names_the_shapes_it_cannot_take():
         geglu_gemm(jnp.zeros((5, 96), jnp.bfloat16), jnp.zeros((2, 96, 256), jnp.bfloat16), 0)
     with pytest.raises(ValueError, match="clusters of 2 need F = 64 a multiple of 2 blocks of 64"):
         geglu_gemm(x, jnp.zeros((2, 128, 128), jnp.bfloat16), 0, tiling=Tiling(cluster=2))
+    with pytest.raises(ValueError, match="delay 4 must be at least 0 and under the 4 stages"):
+        geglu_gemm(x, jnp.zeros((2, 128, 256), jnp.bfloat16), 0, tiling=Tiling(delay=4))
     with pytest.raises(ValueError, match="and 3 programs a multiple of 2"):
         geglu_gemm(x, jnp.zeros((2, 128, 256), jnp.bfloat16), 0, tiling=Tiling(programs=3, cluster=2))
 
@@ -94,7 +96,8 @@ def test_tilings_parse_from_their_names():
     assert Tiling.parse("64x64x4c2") == Tiling(cluster=2)
     assert Tiling.parse("128x32x3w1c2p66") == Tiling(128, 32, 3, warpgroups=1, programs=66, cluster=2)
     assert Tiling.parse("64x64x4p0") == Tiling(programs=0)
-    with pytest.raises(ValueError, match=r"'64x4' is not BxDxS\[wW\]\[cC\]\[pP\]"):
+    assert Tiling.parse("64x64x4c2d1p66") == Tiling(programs=66, cluster=2, delay=1)
+    with pytest.raises(ValueError, match=r"'64x4' is not BxDxS\[wW\]\[cC\]\[dN\]\[pP\]"):
         Tiling.parse("64x4")
 
 
@@ -174,6 +177,7 @@ def _bf16_unit(values: np.ndarray) -> np.ndarray:
         (100, Tiling(programs=2)),  # fewer rows than a tile: padded with zero rows
         (300, Tiling(programs=4, cluster=2)),  # clusters of 2 sharing x tiles, persistent
         (300, Tiling(programs=0, cluster=2)),  # clusters of 2, one program per tile
+        (300, Tiling(programs=3, delay=1)),  # one MMA left in flight, its slot released a step late
     ],
 )
 def test_kernel_is_the_gemm_and_geglu_within_one_bf16_unit(rows, tiling):
@@ -200,7 +204,10 @@ def test_kernel_is_the_gemm_and_geglu_within_one_bf16_unit(rows, tiling):
 
 @pytest.mark.parametrize(
     "rows, tiling",
-    [(968, Tiling()), (969, Tiling()), (300, Tiling()), (968, Tiling(cluster=2)), (969, Tiling(cluster=2))],
+    [
+        (968, Tiling()), (969, Tiling()), (300, Tiling()), (968, Tiling(cluster=2)), (969, Tiling(cluster=2)),
+        (968, Tiling(delay=1)),
+    ],
 )
 def test_the_kernel_lowers_for_hopper_at_pi05_width(rows, tiling):
     """The kernel lowered for CUDA on the CPU (Mosaic GPU's layout inference and shared-memory

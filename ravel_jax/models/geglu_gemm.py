@@ -50,8 +50,10 @@ GELU_C = 0.7978845608028654  # sqrt(2 / pi)
 class Tiling(NamedTuple):
     """`block` output columns per program (its accumulators hold 2 * block: gate, then up),
     `depth` of x's columns per pipeline step, `stages` steps in flight, `warpgroups`
-    compute warpgroups of 128 rows each per program, and `cluster` programs per thread-block
-    cluster sharing their x tiles (1: none shared)."""
+    compute warpgroups of 128 rows each per program, `cluster` programs per thread-block
+    cluster sharing their x tiles (1: none shared), and `delay`: warpgroup MMAs a compute
+    warpgroup leaves in flight as it issues the next step's (0: it waits for each step's
+    before the next; 1: the step before's, whose shared-memory slot is released a step late)."""
 
     block: int = 64
     depth: int = 64
@@ -62,20 +64,24 @@ class Tiling(NamedTuple):
     # program per tile was 1.12x (benchmarks/RESULTS.md). `tiling_for` sets the device's count.
     programs: int = 132
     cluster: int = 1
+    delay: int = 0
 
     @classmethod
     def parse(cls, text: str) -> Tiling:
-        """'BxDxS[wW][cC][pP]': block B, depth D, S stages, W compute warpgroups (2), clusters of C
-        (1) and P programs (Tiling()'s 132 where left out; 0: one per tile); '64x64x4c2' is
-        Tiling(64, 64, 4, cluster=2)."""
-        match = re.fullmatch(r"(\d+)x(\d+)x(\d+)(?:w(\d+))?(?:c(\d+))?(?:p(\d+))?", text)
+        """'BxDxS[wW][cC][dN][pP]': block B, depth D, S stages, W compute warpgroups (2), clusters
+        of C (1), N MMAs left in flight (0) and P programs (Tiling()'s 132 where left out; 0: one
+        per tile); '64x64x4c2' is Tiling(64, 64, 4, cluster=2), '64x64x4d1' Tiling(..., delay=1)."""
+        match = re.fullmatch(r"(\d+)x(\d+)x(\d+)(?:w(\d+))?(?:c(\d+))?(?:d(\d+))?(?:p(\d+))?", text)
         if match is None:
-            raise ValueError(f"GeGLU kernel tiling {text!r} is not BxDxS[wW][cC][pP] (e.g. 64x64x4, 64x64x4c2)")
-        block, depth, stages, warpgroups, cluster, programs = match.groups()
+            raise ValueError(
+                f"GeGLU kernel tiling {text!r} is not BxDxS[wW][cC][dN][pP] (e.g. 64x64x4, 64x64x4c2, 64x64x4d1)"
+            )
+        block, depth, stages, warpgroups, cluster, delay, programs = match.groups()
         default = cls()
         return cls(
             int(block), int(depth), int(stages), int(warpgroups or default.warpgroups),
             default.programs if programs is None else int(programs), int(cluster or default.cluster),
+            int(delay or default.delay),
         )
 
 
@@ -146,9 +152,12 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
             in_specs=[
                 plgpu.BlockSpec(
                     (rows, depth), lambda k: (0, k), transforms=transforms, memory_space=plgpu.SMEM,
-                    collective_axes=("cluster",) if cluster > 1 else (),
+                    collective_axes=("cluster",) if cluster > 1 else (), delay_release=tiling.delay,
                 ),
-                plgpu.BlockSpec((depth, 2 * block), lambda k: (k, 0), transforms=transforms, memory_space=plgpu.SMEM),
+                plgpu.BlockSpec(
+                    (depth, 2 * block), lambda k: (k, 0), transforms=transforms, memory_space=plgpu.SMEM,
+                    delay_release=tiling.delay,
+                ),
             ],
             wg_axis="wg",
             num_compute_wgs=tiling.warpgroups,
@@ -168,6 +177,7 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
             @functools.partial(pl.run_scoped, acc=plgpu.ACC((WARPGROUP_ROWS, 2 * block), jnp.float32))
             def _(acc):
                 run_pipeline(acc)
+                plgpu.wgmma_wait(0)  # the MMAs `tiling.delay` left in flight
                 both = acc[...].astype(x_gmem.dtype).astype(jnp.float32)
                 gate, up = both[:, :block], both[:, block:]
                 gelu = 0.5 * gate * (1.0 + jnp.tanh(GELU_C * (gate + 0.044715 * gate * gate * gate)))
@@ -183,7 +193,7 @@ def _kernel(layer_gmem, x_gmem, stack_gmem, out_gmem, out_smem, *, tiling: Tilin
         def step(_, x_smem, w_smem, acc):
             wg = lax.axis_index("wg")
             plgpu.wgmma(acc, x_smem.at[pl.ds(wg * WARPGROUP_ROWS, WARPGROUP_ROWS)], w_smem)
-            plgpu.wgmma_wait(0)
+            plgpu.wgmma_wait(tiling.delay)
             return acc
 
         pipeline(step, compute)(
@@ -235,6 +245,8 @@ def geglu_gemm(x: Array, stack: Array, layer: Array | int, *, tiling: Tiling = T
     if d % tiling.depth:
         raise ValueError(f"geglu_gemm: D = {d} is not a multiple of the tiling's depth {tiling.depth}")
     cluster = tiling.cluster
+    if not 0 <= tiling.delay < tiling.stages:
+        raise ValueError(f"geglu_gemm: delay {tiling.delay} must be at least 0 and under the {tiling.stages} stages")
     if cluster < 1 or (width // 2) % (tiling.block * cluster) or (tiling.programs % cluster):
         raise ValueError(
             f"geglu_gemm: clusters of {cluster} need F = {width // 2} a multiple of {cluster} blocks of "
