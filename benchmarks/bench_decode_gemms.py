@@ -124,9 +124,9 @@ def gpu_us_per_call(fn, args, calls: int) -> float | None:
     return sum(e["dur"] for e in gpu_kernel_events(trace_dir)) / calls
 
 
-def every_layer(layer_fn, layers: int, **jit_options):
-    """jit (with `jit_options`) of the product for every layer of the stack (one output per layer)."""
-    return jax.jit(lambda *args: tuple(layer_fn(*args, layer) for layer in range(layers)), **jit_options)
+def every_layer(layer_fn, layers: int):
+    """jit of the product for every layer of the stack (one output per layer)."""
+    return jax.jit(lambda *args: tuple(layer_fn(*args, layer) for layer in range(layers)))
 
 
 def main(argv=None) -> None:

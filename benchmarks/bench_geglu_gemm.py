@@ -57,10 +57,6 @@ def cublas_layer(x, stack, layer):
     return (jax.nn.gelu(gate, approximate=True) * up)[0]
 
 
-def kernel_layer(x, stack, layer, *, tiling: Tiling):
-    return geglu_gemm(x, stack, layer, tiling=tiling)
-
-
 def every_layer(layer_fn, layers: int, **jit_options):
     """jit (with `jit_options`) of x, stack -> the outputs [T, F] of layers 0..L-1, each layer
     read in place by its index as the prefill's unrolled layers read theirs."""
@@ -82,7 +78,6 @@ def main(argv=None) -> None:
     parser.add_argument("--results", help="Markdown file to append the table to")
     args = parser.parse_args(argv)
 
-    sms = tiling_for(jax.devices()[0]).programs
     x, stack = inputs(args.tokens, args.width, args.ffw, args.layers)
     cublas = every_layer(cublas_layer, args.layers, compiler_options=PREFILL_COMPILER_OPTIONS["cublas"])
     variants = {"cublas": (cublas, stack)}
@@ -90,12 +85,12 @@ def main(argv=None) -> None:
     for text in args.tilings.split(","):
         tiling = Tiling.parse(text)
         if "p" not in text:
-            tiling = tiling._replace(programs=sms - sms % tiling.cluster)
+            tiling = tiling_for(jax.devices()[0], tiling)
         if args.interpret:
             tiling = tiling._replace(programs=min(tiling.programs, 2 * tiling.cluster))
         if interleaved is None or interleaved[0] != tiling.block:
             interleaved = (tiling.block, interleave_gate_up(stack, tiling.block))
-        variants[f"kernel_{text}"] = (every_layer(functools.partial(kernel_layer, tiling=tiling), args.layers),
+        variants[f"kernel_{text}"] = (every_layer(functools.partial(geglu_gemm, tiling=tiling), args.layers),
                                       interleaved[1])
     interpreted = (
         (lambda: plgpu.force_gpu_interpret_mode(plgpu.InterpretGPUParams())) if args.interpret else contextlib.nullcontext

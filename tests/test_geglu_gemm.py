@@ -113,6 +113,7 @@ def test_policy_runs_one_persistent_program_per_sm_of_its_gpu(model, monkeypatch
     monkeypatch.setattr(geglu_gemm_module, "TILING", Tiling(cluster=2))
     assert tiling_for(OddSms()) == Tiling(programs=112, cluster=2)  # whole clusters of 2
     monkeypatch.setattr(geglu_gemm_module, "TILING", Tiling())
+    assert tiling_for(OddSms(), Tiling(cluster=2)) == Tiling(programs=112, cluster=2)  # a tiling given
     monkeypatch.setattr(jax, "devices", lambda *_: [H100Pcie()])
     policy = RollingPolicy(model, RollingConfig(10, 1), "serving", prefill_gemms="cublas_geglu")
     assert policy.merge(policy.params).PaliGemma.llm.layers.mlp.geglu_tiling == Tiling(programs=114)

@@ -15,9 +15,10 @@ warpgroup streams x and weight tiles into shared memory through TMA, `stages` st
 the compute warpgroups (128 rows each) run warpgroup MMAs into float32 accumulators [128, 2b].
 Programs run in clusters of `cluster` (Hopper's thread-block clusters) whose tiles share rows
 and take neighbouring column blocks: each x tile is read from L2 once for the cluster and
-multicast into every program's shared memory. A 256 x 128 tile of 64-deep steps reads 48 KB
-from L2 for 4.2 MFLOP, so 132 programs at the tensor cores' rate would need about 11 TB/s of L2,
-more than it gives; a cluster of 2 reads 32 KB a step.
+multicast into every program's shared memory (a 256 x 128 tile of 64-deep steps reads 48 KB a
+step from L2 alone, 32 KB in a cluster of 2). Clusters of 2 measured no faster on an H100
+(1.01x-1.03x the kernel's time): at 190 us a layer the programs read about 7.9 TB/s from L2,
+and L2 gives that (benchmarks/RESULTS.md), so the default has none.
 The epilogue rounds gate and up to x's dtype (what the GEMM would have written), applies GeGLU
 in float32, and stores the tile through shared memory with TMA while the next tile starts.
 
@@ -90,17 +91,18 @@ class Tiling(NamedTuple):
 TILING = Tiling()
 
 
-def tiling_for(device) -> Tiling:
-    """TILING with one persistent program per SM of `device` (`core_count`: 132 on an H100
+def tiling_for(device, tiling: Tiling | None = None) -> Tiling:
+    """`tiling` (TILING where None) with one persistent program per SM of `device` (`core_count`: 132 on an H100
     SXM or H200, 114 on an H100 PCIe, 78 on an H20). With more programs than SMs the extra ones
     would start only as others finish and then run their share of tiles alone, about twice the
     kernel's time. A device that reports no SM count (the CPU, where the kernel runs only
-    interpreted), or a TILING of one program per tile, keeps TILING's. The count is rounded
-    down to whole clusters of TILING.cluster."""
+    interpreted), or a tiling of one program per tile, keeps the tiling's. The count is rounded
+    down to whole clusters of the tiling's `cluster`."""
+    tiling = TILING if tiling is None else tiling
     count = getattr(device, "core_count", None)
-    if not count or not TILING.programs:
-        return TILING
-    return TILING._replace(programs=count - count % TILING.cluster)
+    if not count or not tiling.programs:
+        return tiling
+    return tiling._replace(programs=count - count % tiling.cluster)
 
 
 def interleave_gate_up(gate_up: Array, block: int) -> Array:
