@@ -21,8 +21,9 @@ A second table gives the step's tails over its step_params (P50, P95, P99, max o
 stopped (`gc.disable`), with it stopped and the calling thread pinned to one CPU, and with the
 result waited for by polling `is_ready()` instead of blocking in `block_until_ready` (a thread
 woken when the result lands may wake late: on an H200 the step's result was ready 0.2 ms after
-its last kernel, under the profiler), to tell how much of a slow call is the host's and what
-of the host's.
+its last kernel, under the profiler), bare or as the action loop polls (`spin_until_ready`,
+the GIL yielded between polls), to tell how much of a slow call is the host's and what of the
+host's. The hosts take turns over --tail-rounds rounds.
 
   python benchmarks/bench_dispatch.py --attention pallas_layers --results benchmarks/RESULTS.md
 """
@@ -43,6 +44,7 @@ from report import markdown_table, provenance, publish
 
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.rolling import temporal_offset
+from ravel_jax.runtime.ready import spin_until_ready
 
 
 def matmul_chain(n: int):
@@ -90,9 +92,12 @@ def main(argv=None) -> None:
     parser.add_argument("--chains", default="1,35,139", help="the chain_N variants' N, comma-separated")
     parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--tail-repeats", type=int, default=2000, help="the step's calls for its tails")
+    parser.add_argument("--tail-rounds", type=int, default=5, help="rounds of the tails' hosts in turns")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--results", help="Markdown file to append the table to")
     args = parser.parse_args(argv)
+    if args.tail_rounds < 1 or args.tail_repeats % args.tail_rounds:
+        parser.error(f"--tail-repeats {args.tail_repeats} must be a multiple of --tail-rounds {args.tail_rounds}")
 
     policy, obs = benchmark_policy("serving", args.attention, args.small)
     context = jax.block_until_ready(policy.encode_context(policy.params, obs))
@@ -128,26 +133,32 @@ def main(argv=None) -> None:
         dispatch, wall = (statistics.median(v) for v in timed(call, args.repeats))
         rows.append([name, leaves, kernels, f"{dispatch:.3f}", f"{wall:.3f}", f"{dispatch / wall:.2f}"])
         print(f"{name}: dispatch {dispatch:.3f} ms, wall {wall:.3f} ms", flush=True)
-    tail_rows = []
     cpus = os.sched_getaffinity(0)
     blocked = jax.block_until_ready
     hosts = [
         ("as started", False, False, blocked), ("collector stopped", True, False, blocked),
         ("collector stopped, pinned to one CPU", True, True, blocked),
         ("as started, is_ready() polled", False, False, poll_until_ready),
+        ("as started, spin_until_ready (polled, the GIL yielded)", False, False, spin_until_ready),
     ]
-    for host, stop_collector, pin, wait in hosts:
-        if stop_collector:
-            gc.collect()
-            gc.disable()
-        if pin:  # this thread only (jax's own threads keep theirs)
-            os.sched_setaffinity(0, {min(cpus)})
-        try:
-            dispatches, walls = timed(lambda: step(step_params), args.tail_repeats, wait)
-        finally:
-            gc.enable()
-            os.sched_setaffinity(0, cpus)
-        tail_rows.append([host, *tails(dispatches), *tails(walls)])
+    # The hosts in turns, a share of the calls each per round, so that drift over the run
+    # (the card's clocks, the host's) falls on every host alike.
+    measured = {host: ([], []) for host, *_ in hosts}
+    for _ in range(args.tail_rounds):
+        for host, stop_collector, pin, wait in hosts:
+            if stop_collector:
+                gc.collect()
+                gc.disable()
+            if pin:  # this thread only (jax's own threads keep theirs)
+                os.sched_setaffinity(0, {min(cpus)})
+            try:
+                dispatches, walls = timed(lambda: step(step_params), args.tail_repeats // args.tail_rounds, wait)
+            finally:
+                gc.enable()
+                os.sched_setaffinity(0, cpus)
+            measured[host][0].extend(dispatches)
+            measured[host][1].extend(walls)
+    tail_rows = [[host, *tails(dispatches), *tails(walls)] for host, (dispatches, walls) in measured.items()]
     publish(
         f"Host dispatch against argument leaves and kernels, {size_label(args.small)} "
         f"(serving layout, {args.attention} attention)",
@@ -158,7 +169,7 @@ def main(argv=None) -> None:
             markdown_table(
                 ["variant", "argument leaves:", "kernels:", "dispatch ms:", "wall ms:", "dispatch / wall:"], rows
             ),
-            f"\nThe step's tails over {args.tail_repeats} calls, ms:\n\n"
+            f"\nThe step's tails over {args.tail_repeats} calls a host, in turns over {args.tail_rounds} rounds, ms:\n\n"
             + markdown_table(
                 ["host"] + [f"{what} {q}:" for what in ("dispatch", "wall") for q in ("P50", "P95", "P99", "max")],
                 tail_rows,

@@ -26,7 +26,8 @@
 # each in turn, then both profiles (about 250 s). Part T: every goal row under pallas_layers, on
 # one machine (about 300 s; parts R and S, since reverted, are in RESULTS.md). Part U: the host's
 # dispatch of the step against calls with its argument leaves and with as many kernels, then the
-# step's tails as started, with Python's garbage collector stopped, and pinned (about 100 s).
+# step's tails as started, with Python's garbage collector stopped, pinned, and polled in turns,
+# then the goal rows with results blocked for and polled, in turns (about 500 s).
 # Part X: the prefill with its outputs freed, kept, and kept with new observations, plain,
 # without CUDA graphs, as RollingPolicy's two executables and through ContextEncoder, then the
 # runtime's threads design against the interleaved one (about 270 s; part B is the full runtime
@@ -446,8 +447,19 @@ case $part in
         # polling is_ready() for the result beat blocking in block_until_ready (the step's result
         # was ready 0.2 ms after its last kernel on an H200, under the profiler)?
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        # At e12d41b on an H200 the polled row ran last and took 0.91x the blocked one's wall;
+        # the hosts now take turns. Then the goal rows waited for either way, in turns (about 400 s).
         step dispatch 150 bench_dispatch.py --attention pallas_layers --chains 1,35,139 --repeats 300 \
             --results "$out/dispatch.md"
+        limit=150
+        for round in 1 2; do
+            for wait in block poll; do
+                step "wait_$wait" $limit bench_rolling.py --layout serving --attention pallas_layers --wait "$wait" \
+                    --rows rolling_step,rolling_step_table,encode_context,first_action_rolling,sync_full_10 \
+                    --prefill-repeats 30 --repeats 300 --label "round $round" --results "$out/wait.md"
+                limit=90
+            done
+        done
         ;;
     B)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"

@@ -206,12 +206,14 @@ def test_bench_dispatch_times_the_step_beside_calls_of_its_leaves_and_of_many_ke
     results = tmp_path / "RESULTS.md"
     run_script(
         "bench_dispatch.py", "--small", "--attention", "xla", "--chains", "1,20", "--repeats", "5",
-        "--tail-repeats", "20", "--results", str(results),
+        "--tail-repeats", "20", "--tail-rounds", "2", "--results", str(results),
     )
     table, tail = tables(results.read_text())
     assert [row["host"] for row in tail] == [
-        "as started", "collector stopped", "collector stopped, pinned to one CPU", "as started, is_ready() polled"
+        "as started", "collector stopped", "collector stopped, pinned to one CPU", "as started, is_ready() polled",
+        "as started, spin_until_ready (polled, the GIL yielded)",
     ]
+    assert "20 calls a host, in turns over 2 rounds" in results.read_text()
     for row in tail:
         assert 0 < float(row["dispatch P50"]) <= float(row["dispatch max"])
         assert float(row["dispatch P50"]) <= float(row["wall P50"]) <= float(row["wall P95"]) <= float(row["wall max"])

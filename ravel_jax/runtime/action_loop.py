@@ -7,7 +7,8 @@ Each tick (paper section 3.2):
   3. runs `rolling_step` with delta (with kernels of modulation "table", `rolling_step_table`
      with p and the loop's ModulationTable), the newest observation's robot state and, for a
      model with FOP, the newest observation as `fop_obs`; the released slot's h actions are
-     dispatched, stamped with the context's observation time.
+     dispatched, stamped with the context's observation time, once the loop has polled them
+     ready (`spin_until_ready`, which beats sleeping in `block_until_ready` by about 0.1 ms).
 
 Designs (DESIGN.md section 4), `RuntimeConfig.design`:
   "threads": a `ContextWorker` thread encodes the newest observation whenever one newer than
@@ -53,6 +54,7 @@ from ravel_jax.runtime.context_worker import (
 )
 from ravel_jax.runtime.encoder import ContextEncoder
 from ravel_jax.runtime.kernels import RuntimeKernels
+from ravel_jax.runtime.ready import spin_until_ready
 from ravel_jax.runtime.timing import TickRecord, TimingLog
 
 log = logging.getLogger(__name__)
@@ -245,7 +247,7 @@ class ActionLoop:
                     self.kernels.params, job.carry, job.source.obs
                 )
                 self._finish_piece(job, carry)
-        actions = np.asarray(actions)
+        actions = np.asarray(spin_until_ready(actions))
         record = self._record(started, source_time, p, False, scheduled_at, deadline)
         self._last = Dispatch(actions, record)
         return self._last
