@@ -44,7 +44,7 @@ from report import markdown_table, provenance, publish
 
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.rolling import temporal_offset
-from ravel_jax.runtime.ready import spin_until_ready
+from ravel_jax.ready import spin_until_ready
 
 
 def matmul_chain(n: int):

@@ -48,7 +48,7 @@ from ravel_jax.models import geglu_gemm, grid_dependency, prefix_attention, spar
 from ravel_jax.models.decode_gemms import LAYER_TILINGS, parse_layer_tilings
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.observation import Observation
-from ravel_jax.runtime.ready import spin_until_ready
+from ravel_jax.ready import spin_until_ready
 from ravel_jax.rolling import (
     PREFILL_ATTENTIONS, PREFILL_COMPILER_OPTIONS, PREFILL_GEMMS, RollingConfig, RollingPolicy, temporal_offset,
 )

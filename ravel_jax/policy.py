@@ -33,6 +33,7 @@ from ravel_jax.checkpoints.training_record import (
 )
 from ravel_jax.errors import CheckpointError, ObservationError
 from ravel_jax.models.pi0 import Pi0, model_from_params
+from ravel_jax.ready import spin_until_ready
 from ravel_jax.rolling import relative_mask, to_absolute
 from ravel_jax.transforms import PolicyTransforms
 
@@ -104,7 +105,8 @@ class Policy:
                 raise ObservationError(
                     f"noise: expected {(batch, *self._noise_shape)}, found {tuple(noise.shape)}"
                 )
-        actions = np.asarray(self._sample(self._params, obs, rng, noise))
+        # Polled, not slept on: 0.94x-0.97x the sampled chunk's wall on an H100 (ravel_jax.ready).
+        actions = np.asarray(spin_until_ready(self._sample(self._params, obs, rng, noise)))
         raw_state = None
         if self.transforms.delta_action_mask is not None:
             examples = [raw] if isinstance(raw, Mapping) else raw

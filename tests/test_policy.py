@@ -1,10 +1,13 @@
 """The public API end to end: checkpoint dir + raw observation dicts -> openpi's actions."""
 
+import jax
 import numpy as np
 import pytest
 
 import ravel_jax
+from ravel_jax import policy as policy_module
 from ravel_jax.errors import CheckpointError, ObservationError
+from ravel_jax.ready import spin_until_ready
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +47,20 @@ def test_raw_dicts_give_openpis_actions(policy_f32, reference):
 def test_single_example_is_unbatched(policy_f32, reference):
     raw = raw_examples(reference, policy_f32.model.config)[0]
     result = policy_f32.infer(raw, noise=reference["sample_noise"][0])
+    assert result["actions"].shape == (10, 8)
+
+
+def test_infer_polls_the_sampled_chunk_ready(policy_f32, reference, monkeypatch):
+    polled = []
+
+    def recording_spin(tree):
+        polled.append(tree)
+        return spin_until_ready(tree)
+
+    monkeypatch.setattr(policy_module, "spin_until_ready", recording_spin)
+    raw = raw_examples(reference, policy_f32.model.config)[0]
+    result = policy_f32.infer(raw, noise=reference["sample_noise"][0])
+    assert len(polled) == 1 and isinstance(polled[0], jax.Array) and polled[0].shape[1:] == (10, 32)
     assert result["actions"].shape == (10, 8)
 
 

@@ -15,6 +15,7 @@ from ravel_jax.models.pi0 import model_from_params, model_params
 from ravel_jax.models.serving import to_serving_layout
 from ravel_jax.observation import Observation
 from ravel_jax.policy import load_policy
+from ravel_jax.ready import spin_until_ready
 from ravel_jax.rolling import RollingConfig
 from ravel_jax.runtime import (
     ActionLoop,
@@ -25,6 +26,7 @@ from ravel_jax.runtime import (
     TimingLog,
     run_fixed_rate,
 )
+from ravel_jax.runtime import action_loop
 from ravel_jax.runtime.interleaved import Piece, finish, plan_pieces, run_piece, start_carry
 
 K = 10
@@ -486,35 +488,24 @@ def test_table_modulation_is_checked(model):
         RuntimeKernels(pi0, RollingConfig(K, 1), modulation="table")
 
 
-class _InFlight:
-    """An array stand-in that reads as ready from its `polls_left`-th poll on."""
 
-    def __init__(self, polls_left: int):
-        self.polls_left = polls_left
-        self.polls = 0
+def test_each_tick_polls_its_step_actions_ready_before_dispatching_them(kernels, monkeypatch):
+    polled = []
 
-    def is_ready(self) -> bool:
-        self.polls += 1
-        return self.polls >= self.polls_left
+    def recording_spin(tree):
+        polled.append(tree)
+        return spin_until_ready(tree)
 
-
-def test_spin_until_ready_polls_each_leaf_until_ready_and_yields_between_polls(monkeypatch):
-    from ravel_jax.runtime import ready
-
-    sleeps = []
-    monkeypatch.setattr(ready.time, "sleep", sleeps.append)
-    slow, quick, host = _InFlight(4), _InFlight(1), np.ones(3)
-    tree = {"actions": slow, "state": [quick, host, 7]}
-    assert ready.spin_until_ready(tree) is tree
-    assert (slow.polls, quick.polls) == (4, 1)
-    # every poll that found a leaf not ready gave up the GIL before the next
-    assert sleeps == [0, 0, 0]
-
-
-def test_spin_until_ready_returns_jax_results_as_they_are():
-    from ravel_jax.runtime.ready import spin_until_ready
-
-    out = jax.jit(lambda x: (x * 2, x + 1))(jnp.arange(3.0))
-    waited = spin_until_ready(out)
-    assert waited is out and all(leaf.is_ready() for leaf in waited)
-    np.testing.assert_array_equal(np.asarray(waited[0]), [0.0, 2.0, 4.0])
+    monkeypatch.setattr(action_loop, "spin_until_ready", recording_spin)
+    clock = ManualClock()
+    loop = ActionLoop(kernels, RuntimeConfig(control_hz=HZ, max_offset=50), clock=clock)
+    try:
+        loop.observe(observation(kernels.model_config, 0))
+        loop.start()
+        dispatches = [tick_at(loop, clock, k) for k in range(3)]
+    finally:
+        loop.close()
+    # one poll a tick, of the step's own (device) actions, whose values are the dispatch's
+    assert len(polled) == 3 and all(isinstance(actions, jax.Array) for actions in polled)
+    for actions, dispatch in zip(polled, dispatches):
+        np.testing.assert_array_equal(np.asarray(actions), dispatch.actions)

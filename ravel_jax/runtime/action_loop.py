@@ -54,7 +54,7 @@ from ravel_jax.runtime.context_worker import (
 )
 from ravel_jax.runtime.encoder import ContextEncoder
 from ravel_jax.runtime.kernels import RuntimeKernels
-from ravel_jax.runtime.ready import spin_until_ready
+from ravel_jax.ready import spin_until_ready
 from ravel_jax.runtime.timing import TickRecord, TimingLog
 
 log = logging.getLogger(__name__)
