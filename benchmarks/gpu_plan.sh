@@ -27,7 +27,8 @@
 # one machine (about 300 s; parts R and S, since reverted, are in RESULTS.md). Part U: the host's
 # dispatch of the step against calls with its argument leaves and with as many kernels, then the
 # step's tails as started, with Python's garbage collector stopped, pinned, and polled in turns,
-# then the goal rows with results blocked for and polled, in turns (about 500 s).
+# then the goal rows with results blocked for and polled, in turns, and profiles of the polled
+# step and prefill (about 600 s).
 # Part X: the prefill with its outputs freed, kept, and kept with new observations, plain,
 # without CUDA graphs, as RollingPolicy's two executables and through ContextEncoder, then the
 # runtime's threads design against the interleaved one (about 270 s; part B is the full runtime
@@ -459,6 +460,11 @@ case $part in
                     --prefill-repeats 30 --repeats 300 --label "round $round" --results "$out/wait.md"
                 limit=90
             done
+        done
+        # Where the polled step's and prefill's walls go beyond the GPU's span (about 90 s)
+        for function in rolling_step encode_context; do
+            step "profile_${function}_poll" 60 profile_rolling.py --layout serving --attention pallas_layers \
+                --function "$function" --drop-outputs --steps 20 --wait poll --results "$out/profile.md"
         done
         ;;
     B)

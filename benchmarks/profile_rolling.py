@@ -25,7 +25,7 @@ import tempfile
 import jax
 import jax.numpy as jnp
 from bench_rolling import (
-    add_kernel_arguments, add_prefill_arguments, apply_kernel_arguments, benchmark_policy, dispatch_and_wall,
+    WAITS, add_kernel_arguments, add_prefill_arguments, apply_kernel_arguments, benchmark_policy, dispatch_and_wall,
     setup_label, size_label,
 )
 from report import markdown_table, provenance, publish
@@ -155,6 +155,10 @@ def main(argv=None) -> None:
         help="free each call's outputs before the next call (as a control loop that has copied its "
         "actions out), instead of holding them through it",
     )
+    parser.add_argument(
+        "--wait", choices=sorted(WAITS), default="block",
+        help="how each timed call's result is waited for: block_until_ready, or polled as the action loop does",
+    )
     parser.add_argument("--hlo", help="file to write the compiled function's optimised HLO to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--results", help="Markdown file to append the tables to")
@@ -192,7 +196,9 @@ def main(argv=None) -> None:
     def timed_calls() -> tuple[float, float, object, list[float]]:
         """Medians (ms) of the wall time and the host dispatch of `args.steps` calls, the last
         call's result, and every call's wall time."""
-        dispatches, walls, out = dispatch_and_wall(annotated_call, args.steps, drop_outputs=args.drop_outputs)
+        dispatches, walls, out = dispatch_and_wall(
+            annotated_call, args.steps, drop_outputs=args.drop_outputs, wait=WAITS[args.wait]
+        )
         return statistics.median(walls), statistics.median(dispatches), out, walls
 
     bare_wall, bare_dispatch, _, _ = timed_calls()
@@ -226,7 +232,8 @@ def main(argv=None) -> None:
         f"{args.function} profile, {size_label(args.small)} "
         + setup_label(args.layout, args.attention, ", ".join(filter(None, [prefill, kernels_label]))),
         f"{provenance()}; {steps} calls under jax.profiler.trace"
-        + ("; each call's outputs freed before the next." if args.drop_outputs else "; each call's outputs held through the next."),
+        + ("; each call's outputs freed before the next" if args.drop_outputs else "; each call's outputs held through the next")
+        + ("; each result polled ready (spin_until_ready)." if args.wait == "poll" else "; each result waited for by block_until_ready."),
         [
             markdown_table(
                 ["per call", "value:"],
