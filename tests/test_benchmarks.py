@@ -18,6 +18,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 BENCHMARKS = REPO / "benchmarks"
 sys.path.insert(0, str(BENCHMARKS))
+from bench_grid_barrier import barrier_kernel  # noqa: E402
 from bench_prefill_graphs import parse_variant as parse_option_variant  # noqa: E402
 from rolling_variants import parse_variant  # noqa: E402
 
@@ -86,6 +87,7 @@ def test_plan_passes_only_flags_its_scripts_take():
         "bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py",
         "bench_decode_attention.py", "bench_decode_gemms.py", "bench_dispatch.py", "bench_prefill_graphs.py",
         "bench_streams.py", "compare_prefill.py", "bench_prefix_attention.py", "bench_geglu_gemm.py",
+        "bench_grid_barrier.py",
     }
     helps = {script: run_script(script, "--help").stdout for script in scripts}
     # rolling_variants hands the flags it does not take to bench_rolling.
@@ -303,6 +305,23 @@ def test_bench_geglu_gemm_checks_each_tiling_then_reports_ratios(tmp_path):
     for row in table[1:]:
         assert 0 < float(row["error"]) <= 1.25 * cublas_error  # bf16 rounding, not a lost block
         assert row["GPU us per layer"] == ""  # no GPU here
+
+
+def test_bench_grid_barrier_lowers_each_barrier_for_cuda_without_a_gpu(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    run_script("bench_grid_barrier.py", "--barriers", "0,3", "--programs", "8", "--results", str(results))
+    (table,) = tables(results.read_text())
+    assert [(row["barrier"], row["barriers"], row["GPU us a call"]) for row in table] == [
+        (kind, count, "lowered") for kind in ("master", "flat") for count in ("0", "3")
+    ]
+    assert "8 programs" in results.read_text()
+
+
+def test_grid_barrier_refuses_an_unknown_kind_and_a_single_program():
+    with pytest.raises(ValueError, match="'ring' is not one of"):
+        barrier_kernel("ring", 8, 1)
+    with pytest.raises(ValueError, match="at least 2 programs, got 1"):
+        barrier_kernel("flat", 1, 1)
 
 
 def test_bench_decode_gemms_checks_each_kernel_then_reports_ratios(tmp_path):
