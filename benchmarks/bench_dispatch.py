@@ -19,11 +19,11 @@ timed as the step is, each call's outputs freed before the next:
 A second table gives the step's tails over its step_params (P50, P95, P99, max of
 --tail-repeats calls) of dispatch and wall time: as started, with Python's garbage collector
 stopped (`gc.disable`), with it stopped and the calling thread pinned to one CPU, and with the
-result waited for by polling `is_ready()` instead of blocking in `block_until_ready` (a thread
-woken when the result lands may wake late: on an H200 the step's result was ready 0.2 ms after
-its last kernel, under the profiler), bare or as the action loop polls (`spin_until_ready`,
-the GIL yielded between polls), to tell how much of a slow call is the host's and what of the
-host's. The hosts take turns over --tail-rounds rounds.
+result waited for by polling `is_ready()` instead of blocking in `block_until_ready`, bare or
+as the action loop polls (`spin_until_ready`, the GIL yielded between polls), to tell how much
+of a slow call is the host's and what of the host's (on an H100, polled, the step's next
+dispatch took 0.12 ms against 0.31 blocked: a sleeping thread's core goes idle). The hosts take
+turns over --tail-rounds rounds.
 
   python benchmarks/bench_dispatch.py --attention pallas_layers --results benchmarks/RESULTS.md
 """
@@ -43,8 +43,8 @@ from count_kernels import count_launches, parse_computations
 from report import markdown_table, provenance, publish
 
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
-from ravel_jax.rolling import temporal_offset
 from ravel_jax.ready import spin_until_ready
+from ravel_jax.rolling import temporal_offset
 
 
 def matmul_chain(n: int):

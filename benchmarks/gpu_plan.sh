@@ -450,12 +450,11 @@ case $part in
         done
         ;;
     U)  # the step's dispatch (0.11 to 0.46 ms on the H100s so far): its 58 argument leaves, or
-        # the 139 kernels of its CUDA graph? And how much of its P95 is the host's, and does
-        # polling is_ready() for the result beat blocking in block_until_ready (the step's result
-        # was ready 0.2 ms after its last kernel on an H200, under the profiler)?
+        # the 139 kernels of its CUDA graph? And how much of its P95 is the host's, and how much
+        # does polling the result ready beat sleeping in block_until_ready? (At 74c031e on an
+        # H100, in turns: the step 0.80x-0.83x, its next dispatch 0.12 against 0.31 ms.) Then the
+        # goal rows waited for either way, in turns, and profiles of the polled calls.
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        # At e12d41b on an H200 the polled row ran last and took 0.91x the blocked one's wall;
-        # the hosts now take turns. Then the goal rows waited for either way, in turns (about 400 s).
         step dispatch 150 bench_dispatch.py --attention pallas_layers --chains 1,35,139 --repeats 300 \
             --results "$out/dispatch.md"
         limit=150

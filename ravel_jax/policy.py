@@ -105,7 +105,7 @@ class Policy:
                 raise ObservationError(
                     f"noise: expected {(batch, *self._noise_shape)}, found {tuple(noise.shape)}"
                 )
-        # Polled, not slept on: 0.94x-0.97x the sampled chunk's wall on an H100 (ravel_jax.ready).
+        # Polled, not slept on: 0.96x-0.97x the wall of prefill + 10 steps on an H100 (ravel_jax.ready).
         actions = np.asarray(spin_until_ready(self._sample(self._params, obs, rng, noise)))
         raw_state = None
         if self.transforms.delta_action_mask is not None:

@@ -1,8 +1,9 @@
 """Waiting for a device result by polling it, not by sleeping on it.
 
 `jax.block_until_ready` (and np.asarray of a result in flight) puts the calling thread to sleep
-until the runtime wakes it once the result is there. The woken thread starts late, and the
-next call it dispatches runs on a core that has gone idle. On one H100 host, in turns, the
+until the runtime wakes it once the result is there. Its core goes idle meanwhile, and the next
+call it dispatches runs slowly; the result itself is not ready any sooner when polled (0.29-0.31
+ms from the GPU's last kernel either way, profiled on an H200). On one H100 host, in turns, the
 rolling step's wall was 1.267-1.284 ms waited for so, and 1.024-1.057 ms polled by
 `spin_until_ready` (0.80x-0.83x; P95 1.13-1.14 against 1.73-1.78 ms); encode_context 9.28-9.33
 against 9.79-9.88 ms, prefill + 10 steps 16.11-16.12 against 16.69-16.74. The step's dispatch
