@@ -141,7 +141,7 @@ def _params_path(params_dir) -> epath.Path:
             f"{path}: not an orbax PyTree checkpoint (no _METADATA file); "
             "expected the `params/` directory of an openpi checkpoint"
         )
-    return epath.Path(path)
+    return epath.Path(path.absolute())  # orbax reads OCDBT only from an absolute path
 
 
 def _stored_leaves(params_dir) -> tuple[epath.Path, dict[str, tuple[tuple[str, ...], Any]]]:
