@@ -48,6 +48,7 @@ from ravel_jax.models import geglu_gemm, grid_dependency, prefix_attention, spar
 from ravel_jax.models.decode_gemms import LAYER_TILINGS, parse_layer_tilings
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.observation import Observation
+from ravel_jax.policy import present_cameras
 from ravel_jax.ready import spin_until_ready
 from ravel_jax.rolling import (
     PREFILL_ATTENTIONS, PREFILL_COMPILER_OPTIONS, PREFILL_GEMMS, RollingConfig, RollingPolicy, temporal_offset,
@@ -271,6 +272,11 @@ def main(argv=None) -> None:
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--rows", help="comma-separated subset of rows to measure (default: all)")
     parser.add_argument(
+        "--absent-cameras", default="",
+        help="comma-separated cameras left out of the prefix, as load_policy(absent_cameras=...) "
+        "does (pi05_droid's right_wrist_0_rgb, always masked)",
+    )
+    parser.add_argument(
         "--wait", choices=sorted(WAITS), default="block",
         help="how each call's result is waited for: block_until_ready, or polled as the action loop does",
     )
@@ -279,6 +285,8 @@ def main(argv=None) -> None:
 
     rolling_config = RollingConfig(args.slots, args.actions_per_slot)
     model_config = benchmark_model_config(rolling_config.horizon, args.text_tokens, args.small)
+    absent = tuple(filter(None, args.absent_cameras.split(",")))
+    model_config = model_config.replace(image_keys=present_cameras(model_config.image_keys, absent))
     graphdef, params = random_params(model_config, seed=0)
     model = nnx.merge(graphdef, params)
     policy = RollingPolicy(
@@ -413,12 +421,13 @@ def main(argv=None) -> None:
         table_rows.append([name, f"{median:.3f}", f"{p95:.3f}", f"{worst:.3f}", ratio, *roofline])
     parts = [
         f"{policy.prefill_gemms} prefill GEMMs", f"{policy.prefill_attention} prefill attention", kernels_label,
-        "results polled (spin_until_ready)" if args.wait == "poll" else "", args.label,
+        "results polled (spin_until_ready)" if args.wait == "poll" else "",
+        f"without {', '.join(absent)}" if absent else "", args.label,
     ]
     publish(
         f"Rolling inference latency, {size_label(args.small)} "
         f"{setup_label(args.layout, args.attention, ', '.join(filter(None, parts)))}",
-        f"{provenance()}; batch 1, 3 cameras, {args.text_tokens} text tokens, K={args.slots}, "
+        f"{provenance()}; batch 1, {len(model_config.image_keys)} cameras, {args.text_tokens} text tokens, K={args.slots}, "
         f"h={args.actions_per_slot}. Ratio: median over sync_full_10 (the full-denoising baseline, "
         f"measured in the same run). Roofline: XLA cost analysis at {PEAK_FLOPS / 1e12:.0f} TFLOP/s "
         f"and {PEAK_BYTES / 1e12:.1f} TB/s (XLA counts a loop body once, so scanned layers "

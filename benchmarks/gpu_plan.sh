@@ -39,6 +39,7 @@
 # GeGLU: outputs compared (also a padded batch and float32 weights), rows in turns, the profile
 # (about 450 s). Part D: the prefill's attention as one Mosaic GPU kernel against XLA's, rows in
 # turns (about 330 s). Part PA: that kernel's tilings alone and in the prefill (about 550 s).
+# Part AC: the goal rows with pi05_droid's masked camera left out of the prefix, against all three.
 # Part GB: a grid-wide barrier's cost inside one Mosaic GPU kernel (`bench_grid_barrier.py`).
 # Part GC: the GeGLU kernel's tilings (clusters of 2 sharing x tiles, MMAs left in flight),
 # alone and in the prefill (about 550 s).
@@ -48,13 +49,13 @@
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|AC|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|AC|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|AC|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -425,6 +426,21 @@ case $part in
             done
         done
         ;;
+    AC)  # pi05_droid's deployment: its right wrist camera always masked, so left out of the
+        # prefix (load_policy(absent_cameras=...); 712 prefix tokens against 968, SigLIP over 2
+        # cameras), against all 3, in turns over two rounds, results polled (about 250 s)
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        limit=150
+        for round in 1 2; do
+            for absent in "" right_wrist_0_rgb; do
+                step "cameras_${absent:-all}" $limit bench_rolling.py --layout serving --attention pallas_layers \
+                    --wait poll --absent-cameras "$absent" --prefill-repeats 30 --repeats 300 \
+                    --rows rolling_step,encode_context,first_action_rolling,sync_full_10 \
+                    --label "round $round" --results "$out/cameras.md"
+                limit=90
+            done
+        done
+        ;;
     GB)  # what a grid-wide barrier costs in one Mosaic GPU kernel of one program per SM, before a
         # persistent decode layer (about 5 barriers a layer, 90 a step) is written (about 60 s)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
@@ -482,7 +498,7 @@ case $part in
             --pieces 2 --threads-pieces 3 --modulation table --results "$out/runtime_table.md"
         ;;
     *)
-        echo "part must be A, B, C, D, E, F, G, GB, GC, H, I, J, K, L, M, N, O, P, PA, Q, T, U, V, X or Y, got $part" >&2
+        echo "part must be A, AC, B, C, D, E, F, G, GB, GC, H, I, J, K, L, M, N, O, P, PA, Q, T, U, V, X or Y, got $part" >&2
         exit 2
         ;;
 esac

@@ -16,6 +16,11 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
         "--delta-action-mask", type=_delta_action_mask,
         help="openpi's make_bool_mask counts of the dims trained as deltas, e.g. 6,-1,6,-1 for ALOHA",
     )
+    parser.add_argument(
+        "--absent-cameras", type=lambda spec: tuple(filter(None, spec.split(","))), default=(),
+        help="comma-separated cameras of the checkpoint this robot never has (pi05_droid: "
+        "right_wrist_0_rgb), left out of the prefix; requests must send them masked or not at all",
+    )
 
 
 def _delta_action_mask(spec: str) -> tuple[bool, ...]:
@@ -39,5 +44,6 @@ def load_policy_from_args(args: argparse.Namespace, **kwargs):
         action_horizon=args.action_horizon,
         max_token_len=args.max_token_len,
         delta_action_mask=args.delta_action_mask,
+        absent_cameras=args.absent_cameras,
         **kwargs,
     )

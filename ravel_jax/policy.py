@@ -118,6 +118,20 @@ class Policy:
         return {"actions": robot_actions, "policy_timing": {"infer_ms": infer_ms}}
 
 
+def present_cameras(image_keys: Sequence[str], absent: Sequence[str]) -> tuple[str, ...]:
+    """`image_keys` without the `absent` cameras; each absent one must be among them, once, and
+    at least one camera must be left."""
+    unknown = [key for key in absent if key not in image_keys]
+    if unknown:
+        raise ValueError(f"absent_cameras {unknown} are not among the checkpoint's cameras {list(image_keys)}")
+    if len(set(absent)) != len(absent):
+        raise ValueError(f"absent_cameras names a camera twice: {list(absent)}")
+    present = tuple(key for key in image_keys if key not in absent)
+    if not present:
+        raise ValueError(f"absent_cameras leaves none of the checkpoint's cameras {list(image_keys)}")
+    return present
+
+
 def load_policy(
     checkpoint_dir: str | os.PathLike | None = None,
     *,
@@ -129,6 +143,7 @@ def load_policy(
     discrete_state_input: bool | None = None,
     robot_action_dim: int | None = None,
     delta_action_mask: Sequence[bool] | None = None,
+    absent_cameras: Sequence[str] = (),
     num_steps: int = 10,
     seed: int = 0,
 ) -> Policy:
@@ -147,6 +162,12 @@ def load_policy(
         relative to the state (`DeltaActions`: ALOHA's `make_bool_mask(6, -1, 6, -1)`, the old
         pi0 LIBERO configs' (6, -1)), the mask; `infer` then adds the raw state back on those
         dims, as openpi's `AbsoluteActions`. Not in the checkpoint: openpi keeps it in the config.
+      absent_cameras: cameras of the checkpoint that this robot never has (pi05_droid's
+        right_wrist_0_rgb, always sent masked). The model leaves them out of its prefix: openpi
+        encodes a masked camera and then masks its tokens out of every attention and position,
+        so its actions are the same (to float rounding), for a third less SigLIP work and 256
+        fewer prefix tokens a camera. An observation that sends such a camera unmasked is an
+        ObservationError.
 
     A checkpoint exported by RAVEL's training carries these three in `ravel.json`, with its
     relative-action dims and slot size (`ravel_jax.checkpoints.training_record`); they are then
@@ -179,7 +200,7 @@ def load_policy(
         overrides["max_token_len"] = max_token_len
     param_dtype = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
     config, params, norm_stats = read_checkpoint(checkpoint_dir, param_dtype, **overrides)
-    config = config.replace(dtype=dtype)
+    config = config.replace(dtype=dtype, image_keys=present_cameras(config.image_keys, absent_cameras))
     if asset_id is None:
         if len(norm_stats) != 1:
             raise CheckpointError(
@@ -197,6 +218,7 @@ def load_policy(
         discrete_state_input=discrete_state_input,
         robot_action_dim=robot_action_dim,
         delta_action_mask=delta_action_mask,
+        absent_cameras=absent_cameras,
     )
     model = model_from_params(config, params)
     if record is not None and len(record.relative_dims or ()) > config.action_dim:

@@ -46,7 +46,10 @@ class PolicyTransforms:
     `robot_action_dim` is how many action dims the robot takes (openpi's output slicing, e.g. 7
     for LIBERO). `delta_action_mask`: openpi's mask of the action dims its training config made
     relative to the raw state (`DeltaActions`; `parse_delta_action_mask`), or None. Build it from
-    a model config with `from_config`.
+    a model config with `from_config`. `absent_cameras`: cameras the checkpoint was trained
+    with that this deployment never has (`load_policy(absent_cameras=...)`, whose model then
+    leaves them out of its prefix); an observation may omit them or send them masked, and one
+    that sends such a camera unmasked is refused rather than silently dropped.
     """
 
     norm_stats: Mapping[str, NormStats]
@@ -58,6 +61,7 @@ class PolicyTransforms:
     discrete_state_input: bool
     image_resolution: tuple[int, int] = IMAGE_RESOLUTION
     delta_action_mask: tuple[bool, ...] | None = None
+    absent_cameras: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.robot_action_dim > self.action_dim:
@@ -65,6 +69,9 @@ class PolicyTransforms:
                 f"robot_action_dim={self.robot_action_dim} exceeds the model's "
                 f"action_dim={self.action_dim}"
             )
+        both = sorted(set(self.absent_cameras) & set(self.image_keys))
+        if both:
+            raise ValueError(f"cameras {both} are both absent and among the model's image_keys")
         mask = self.delta_action_mask
         if mask is not None and len(mask) > self.norm_stats["state"].dim:
             raise ValueError(
@@ -82,12 +89,14 @@ class PolicyTransforms:
         discrete_state_input: bool | None = None,
         robot_action_dim: int | None = None,
         delta_action_mask: Sequence[bool] | None = None,
+        absent_cameras: Sequence[str] = (),
     ) -> PolicyTransforms:
         """openpi's choices for `config`: quantiles and discrete state input for pi0.5, z-score
         and no state in the prompt for pi0.
 
         Pass `discrete_state_input=False` for pi0.5 checkpoints trained without the state in the
         prompt (`pi05_libero`). `robot_action_dim` defaults to the dims of the `actions` stats.
+        `absent_cameras` must be left out of `config.image_keys` already.
         """
         return cls(
             norm_stats=norm_stats,
@@ -103,6 +112,7 @@ class PolicyTransforms:
             else discrete_state_input,
             image_resolution=(config.vision.image_size, config.vision.image_size),
             delta_action_mask=None if delta_action_mask is None else tuple(delta_action_mask),
+            absent_cameras=tuple(absent_cameras),
         )
 
     def example(self, raw: Mapping[str, Any]) -> dict[str, Any]:
@@ -114,6 +124,14 @@ class PolicyTransforms:
             raise ObservationError(
                 f"raw 'image' must map camera keys to frames, found {type(raw['image']).__name__}"
             )
+        for key in self.absent_cameras:
+            mask = raw.get("image_mask", {}).get(key)
+            if key in raw["image"] and (mask is None or _mask(key, mask)):
+                raise ObservationError(
+                    f"camera {key!r} is declared absent (absent_cameras), so the model leaves it out "
+                    "of its prefix; send it masked (image_mask False) or not at all, not with "
+                    + ("no image_mask" if mask is None else "image_mask True")
+                )
         state = np.asarray(raw["state"])
         if state.ndim != 1 or state.shape[0] > self.action_dim:
             raise ObservationError(

@@ -1,5 +1,8 @@
 """The public API end to end: checkpoint dir + raw observation dicts -> openpi's actions."""
 
+import argparse
+import pathlib
+
 import jax
 import numpy as np
 import pytest
@@ -10,15 +13,21 @@ from ravel_jax.errors import CheckpointError, ObservationError
 from ravel_jax.ready import spin_until_ready
 
 
-@pytest.fixture(scope="module")
-def policy_f32(fixture_dir):
+def fixture_policy(fixture_dir, **options):
+    """openpi's fixture checkpoint in float32, at the reference's horizon and prompt length."""
     return ravel_jax.load_policy(
         fixture_dir / "checkpoint",
         tokenizer=fixture_dir / "tokenizer" / "standin_spm.model",
         dtype="float32",
         action_horizon=10,
         max_token_len=48,
+        **options,
     )
+
+
+@pytest.fixture(scope="module")
+def policy_f32(fixture_dir):
+    return fixture_policy(fixture_dir)
 
 
 def raw_examples(reference, config):
@@ -107,14 +116,7 @@ def test_bundled_checkpoint_is_the_fixture(fixture_dir):
 
 def test_delta_action_checkpoint_returns_absolute_actions(policy_f32, fixture_dir, reference):
     """An openpi delta-action config (ALOHA-style mask): infer adds each example's raw state."""
-    delta = ravel_jax.load_policy(
-        fixture_dir / "checkpoint",
-        tokenizer=fixture_dir / "tokenizer" / "standin_spm.model",
-        dtype="float32",
-        action_horizon=10,
-        max_token_len=48,
-        delta_action_mask=(True,) * 6 + (False,),
-    )
+    delta = fixture_policy(fixture_dir, delta_action_mask=(True,) * 6 + (False,))
     raw = raw_examples(reference, policy_f32.model.config)
     plain = policy_f32.infer(raw, noise=reference["sample_noise"])["actions"]
     got = delta.infer(raw, noise=reference["sample_noise"])["actions"]
@@ -127,3 +129,73 @@ def test_delta_action_checkpoint_returns_absolute_actions(policy_f32, fixture_di
 
     with pytest.raises(ValueError, match="rolling mode cannot serve openpi delta actions"):
         policy_server(delta, "rolling", warmup=False)
+
+
+@pytest.fixture(scope="module")
+def policy_two_cameras(fixture_dir):
+    return fixture_policy(fixture_dir, absent_cameras=("right_wrist_0_rgb",))
+
+
+def test_an_absent_camera_gives_openpis_actions_for_it_masked(policy_two_cameras, policy_f32, reference):
+    """openpi's example 1 has its right wrist camera masked: leaving it out of the prefix gives
+    the same actions, from a prefix 256 tokens shorter."""
+    config = policy_two_cameras.model.config
+    assert config.image_keys == ("base_0_rgb", "left_wrist_0_rgb")
+    assert config.prefix_len == len(reference["prefix_input_mask"][1]) - config.vision.num_patches
+    raw = raw_examples(reference, policy_f32.model.config)[1]  # all three cameras
+    assert raw["image_mask"]["right_wrist_0_rgb"] is False
+    result = policy_two_cameras.infer(raw, noise=reference["sample_noise"][1])
+    expected = policy_two_cameras.transforms.actions_out(reference["f32_actions_10steps"][1])
+    stats = policy_two_cameras.transforms.norm_stats["actions"]
+    np.testing.assert_allclose(result["actions"], expected, rtol=0, atol=1e-4 * np.max((stats.q99 - stats.q01) / 2))
+    # sent without the camera at all, the same
+    del raw["image"]["right_wrist_0_rgb"], raw["image_mask"]["right_wrist_0_rgb"]
+    again = policy_two_cameras.infer(raw, noise=reference["sample_noise"][1])
+    np.testing.assert_array_equal(again["actions"], result["actions"])
+
+
+def test_an_absent_camera_sent_unmasked_is_refused(policy_two_cameras, policy_f32, reference):
+    raw = raw_examples(reference, policy_f32.model.config)[0]  # its right wrist is unmasked
+    with pytest.raises(ObservationError, match="'right_wrist_0_rgb' is declared absent.*image_mask True"):
+        policy_two_cameras.infer(raw)
+    del raw["image_mask"]["right_wrist_0_rgb"]
+    with pytest.raises(ObservationError, match="'right_wrist_0_rgb' is declared absent.*no image_mask"):
+        policy_two_cameras.infer(raw)
+
+
+@pytest.mark.parametrize(
+    ("absent", "message"),
+    [
+        (("wrist",), r"absent_cameras \['wrist'\] are not among the checkpoint's cameras"),
+        (("base_0_rgb", "base_0_rgb"), "names a camera twice"),
+        (("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"), "leaves none of the checkpoint's cameras"),
+    ],
+)
+def test_absent_cameras_must_be_some_of_the_checkpoints(fixture_dir, absent, message):
+    with pytest.raises(ValueError, match=message):
+        ravel_jax.load_policy(
+            fixture_dir / "checkpoint", tokenizer=fixture_dir / "tokenizer" / "standin_spm.model",
+            absent_cameras=absent,
+        )
+
+
+def test_a_relative_checkpoint_path_loads(fixture_dir, monkeypatch):
+    """orbax reads an OCDBT checkpoint only from an absolute path; a relative one must work too."""
+    monkeypatch.chdir(fixture_dir.parent)
+    policy = ravel_jax.load_policy(
+        pathlib.Path(fixture_dir.name) / "checkpoint",
+        tokenizer=pathlib.Path(fixture_dir.name) / "tokenizer" / "standin_spm.model",
+    )
+    assert policy.model.config.image_keys == ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+
+
+def test_the_cli_passes_absent_cameras_to_the_policy():
+    from eval.policy_args import add_policy_arguments, load_policy_from_args
+
+    parser = argparse.ArgumentParser()
+    add_policy_arguments(parser)
+    args = parser.parse_args(["--absent-cameras", "right_wrist_0_rgb,left_wrist_0_rgb"])
+    assert args.absent_cameras == ("right_wrist_0_rgb", "left_wrist_0_rgb")
+    policy = load_policy_from_args(args)  # the bundled checkpoint
+    assert policy.model.config.image_keys == ("base_0_rgb",)
+    assert policy.transforms.absent_cameras == ("right_wrist_0_rgb", "left_wrist_0_rgb")
