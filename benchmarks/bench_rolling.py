@@ -181,6 +181,14 @@ def random_observation(config: Pi0Config, seed: int) -> Observation:
     )
 
 
+def add_wait_argument(parser) -> None:
+    """--wait: how each timed call's result is waited for (WAITS)."""
+    parser.add_argument(
+        "--wait", choices=sorted(WAITS), default="block",
+        help="how each timed call's result is waited for: block_until_ready, or polled as the action loop does",
+    )
+
+
 def add_prefill_arguments(parser) -> None:
     """--prefill-gemms and --prefill-attention: how encode_context compiles (RollingPolicy's)."""
     parser.add_argument(
@@ -276,10 +284,7 @@ def main(argv=None) -> None:
         help="comma-separated cameras left out of the prefix, as load_policy(absent_cameras=...) "
         "does (pi05_droid's right_wrist_0_rgb, always masked)",
     )
-    parser.add_argument(
-        "--wait", choices=sorted(WAITS), default="block",
-        help="how each call's result is waited for: block_until_ready, or polled as the action loop does",
-    )
+    add_wait_argument(parser)
     args = parser.parse_args(argv)
     kernels_label = apply_kernel_arguments(args)
 
@@ -321,6 +326,7 @@ def main(argv=None) -> None:
 
     context = jax.block_until_ready(policy.encode_context(params, obs))
     prefix_tokens, prefix_mask, _ = jax.block_until_ready(embed_prefix(params, obs))
+    wait = WAITS[args.wait]
     holder = {"state": policy.init_state(jax.random.key(2), 1)}
     # The steps take the part of params that they read, as a control loop passes them.
     step_params = policy.step_params(params)
@@ -348,7 +354,6 @@ def main(argv=None) -> None:
         chunk, holder["state"] = policy.synchronous_chunk(params, holder["state"], obs, 0.0)
         wait(chunk)
 
-    wait = WAITS[args.wait]
     measurements = {
         "encode_context": lambda: (
             timed(lambda: wait(policy.encode_context(params, obs)), args.prefill_repeats),

@@ -25,8 +25,8 @@ import tempfile
 import jax
 import jax.numpy as jnp
 from bench_rolling import (
-    WAITS, add_kernel_arguments, add_prefill_arguments, apply_kernel_arguments, benchmark_policy, dispatch_and_wall,
-    setup_label, size_label,
+    WAITS, add_kernel_arguments, add_prefill_arguments, add_wait_argument, apply_kernel_arguments, benchmark_policy,
+    dispatch_and_wall, setup_label, size_label,
 )
 from report import markdown_table, provenance, publish
 
@@ -155,10 +155,7 @@ def main(argv=None) -> None:
         help="free each call's outputs before the next call (as a control loop that has copied its "
         "actions out), instead of holding them through it",
     )
-    parser.add_argument(
-        "--wait", choices=sorted(WAITS), default="block",
-        help="how each timed call's result is waited for: block_until_ready, or polled as the action loop does",
-    )
+    add_wait_argument(parser)
     parser.add_argument("--hlo", help="file to write the compiled function's optimised HLO to")
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--results", help="Markdown file to append the tables to")
