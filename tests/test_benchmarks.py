@@ -5,6 +5,7 @@ one. These runs check that every flag the plan passes exists, that bench_rolling
 row the plan asks for, and that each script's appended table has its rows and its baseline.
 """
 
+import json
 import os
 import re
 import shlex
@@ -23,16 +24,42 @@ from bench_prefill_graphs import parse_variant as parse_option_variant  # noqa: 
 from rolling_variants import parse_variant  # noqa: E402
 
 
-def run_script(script: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+def run_python(*argv: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    """Runs `python ARGV` in benchmarks/ on the CPU the way gpu_plan.sh runs the scripts."""
     env = dict(
         os.environ, JAX_PLATFORMS="cpu", RAVEL_COMMIT="test", PYTHONPATH=f"{REPO}{os.pathsep}{BENCHMARKS}"
     )
     proc = subprocess.run(
-        [sys.executable, str(BENCHMARKS / script), *args],
-        capture_output=True, text=True, env=env, cwd=BENCHMARKS, timeout=timeout,
+        [sys.executable, *argv], capture_output=True, text=True, env=env, cwd=BENCHMARKS, timeout=timeout
     )
-    assert proc.returncode == 0, f"{script} {' '.join(args)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    assert proc.returncode == 0, f"{' '.join(argv)[:300]} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     return proc
+
+
+def run_script(script: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    return run_python(str(BENCHMARKS / script), *args, timeout=timeout)
+
+
+# Prints each script's --help as JSON, all in one interpreter: thirteen processes each importing
+# jax took 41 s of the suite to read text that argparse writes before any script's work starts.
+HELP_PRINTER = """
+import contextlib, io, json, runpy, sys
+helps = {}
+for script in sys.argv[1:]:
+    sys.argv = [script, "--help"]
+    with contextlib.redirect_stdout(io.StringIO()) as text, contextlib.suppress(SystemExit):
+        runpy.run_path(script, run_name="__main__")
+    helps[script] = text.getvalue()
+print(json.dumps(helps))
+"""
+
+
+def script_helps(scripts: set[str]) -> dict[str, str]:
+    """Each script's --help text, read in one process."""
+    helps = json.loads(run_python("-c", HELP_PRINTER, *sorted(scripts)).stdout.splitlines()[-1])
+    for script, text in helps.items():
+        assert "usage:" in text, f"{script} --help printed no usage:\n{text[-2000:]}"
+    return helps
 
 
 def plan_rows() -> str:
@@ -89,7 +116,7 @@ def test_plan_passes_only_flags_its_scripts_take():
         "bench_streams.py", "compare_prefill.py", "bench_prefix_attention.py", "bench_geglu_gemm.py",
         "bench_grid_barrier.py",
     }
-    helps = {script: run_script(script, "--help").stdout for script in scripts}
+    helps = script_helps(scripts)
     # rolling_variants hands the flags it does not take to bench_rolling.
     helps["rolling_variants.py"] += helps["bench_rolling.py"]
     measured = set(plan_rows().split(","))  # what the next test runs
