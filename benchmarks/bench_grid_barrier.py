@@ -15,8 +15,11 @@ passes B barriers in a row (B in `--barriers`) and then writes one row each. Two
           semaphore a program already at barrier b + 1 could take a token meant for a slower
           one still at b, and the two would wait on each other.)
   flat    every program signals `count` and waits for it to reach P (b + 1) without
-          decrementing: one round trip. A master barrier after the last one lets program 0 take
-          `count` back to 0, as the global semaphores must be at the kernel's end.
+          decrementing: one round trip. Nothing takes `count` back to 0: Pallas zero-fills a
+          kernel's global semaphores (`pl.get_global`) before each call.
+
+On an H200 (benchmarks/RESULTS.md, "part GB") the flat barrier cost 0.84 us and the master
+37 us: its 131 waiters each take a token by an atomic decrement of one word, one after another.
 
 Timed: the kernels' GPU time in a profiler trace (`--calls` calls), and the cost of one barrier
 as the slope between the smallest and largest B. Without a GPU the kernels are lowered for CUDA
@@ -77,14 +80,6 @@ def barrier_kernel(kind: str, programs: int, barriers: int):
             return carry
 
         jax.lax.fori_loop(0, barriers, body, 0)
-        if kind == "flat" and barriers:
-            # every program is past its last wait on `count` once all have passed this one
-            _master_barrier(arrive, release.at[0], programs, program)
-
-            @pl.when(program == 0)
-            def _():
-                plgpu.semaphore_wait(count, programs * barriers, memory_scope="gpu")
-
         out_ref[program] = x_ref[program] + 1.0
 
     return jax.jit(
@@ -124,7 +119,7 @@ def main(argv=None) -> None:
             out = jax.block_until_ready(kernel(x))
             if not bool(jnp.all(out == 1.0)):
                 raise SystemExit(f"{kind} with {barriers} barriers: wrong output")
-            jax.block_until_ready(kernel(x))  # the semaphores are back at 0: a second call passes
+            jax.block_until_ready(kernel(x))  # a second call starts from zeroed semaphores and passes
             times[barriers] = gpu_us_per_call(kernel, (x,), args.calls)
             rows.append([kind, barriers, f"{times[barriers]:.2f}", ""])
             print(f"{kind} {barriers}: {times[barriers]:.2f} us", flush=True)
