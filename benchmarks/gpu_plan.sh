@@ -41,6 +41,8 @@
 # turns (about 330 s). Part PA: that kernel's tilings alone and in the prefill (about 550 s).
 # Part AC: the goal rows with pi05_droid's masked camera left out of the prefix, against all three.
 # Part GB: a grid-wide barrier's cost inside one Mosaic GPU kernel (`bench_grid_barrier.py`).
+# Part PC: 18 chained decode products as one kernel each against one persistent kernel that
+# streams their weights ahead of its grid barriers (`bench_persistent_chain.py`).
 # Part GC: the GeGLU kernel's tilings (clusters of 2 sharing x tiles, MMAs left in flight),
 # alone and in the prefill (about 550 s).
 # Parts B and C are issue 7's runtime tables.
@@ -49,13 +51,13 @@
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|AC|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|AC|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|PC|Q|T|U|V|X|Y
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|AC|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|AC|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|Q|T|U|V|X|Y}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|AC|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|PC|Q|T|U|V|X|Y}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|AC|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|PC|Q|T|U|V|X|Y}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -445,6 +447,12 @@ case $part in
         # persistent decode layer (about 5 barriers a layer, 90 a step) is written (about 60 s)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step barrier 100 bench_grid_barrier.py --barriers 0,1,10,100,1000 --results "$out/barrier.md"
+        ;;
+    PC)  # chained decode products (the MLP's first, 16 MB a layer, 18 layers): XLA's dots, one
+        # swap-AB Mosaic kernel a product, and one persistent kernel for the chain whose weight
+        # loads run ahead of its grid barriers, over two tilings (about 120 s)
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        step chain 150 bench_persistent_chain.py --tilings 256x4,128x6 --repeats 300 --results "$out/chain.md"
         ;;
     GC)  # the GeGLU kernel's tilings: at 6da572d and e80f002 clusters of 2 sharing x tiles by
         # TMA multicast were 1.01x-1.03x its time (L2 is not its limit). Next, each compute

@@ -14,12 +14,15 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 BENCHMARKS = REPO / "benchmarks"
 sys.path.insert(0, str(BENCHMARKS))
 from bench_grid_barrier import barrier_kernel  # noqa: E402
+from bench_persistent_chain import parse_tiling, persistent_chain, swapped_product  # noqa: E402
 from bench_prefill_graphs import parse_variant as parse_option_variant  # noqa: E402
 from rolling_variants import parse_variant  # noqa: E402
 
@@ -114,7 +117,7 @@ def test_plan_passes_only_flags_its_scripts_take():
         "bench_runtime.py", "bench_rolling.py", "profile_rolling.py", "rolling_variants.py",
         "bench_decode_attention.py", "bench_decode_gemms.py", "bench_dispatch.py", "bench_prefill_graphs.py",
         "bench_streams.py", "compare_prefill.py", "bench_prefix_attention.py", "bench_geglu_gemm.py",
-        "bench_grid_barrier.py",
+        "bench_grid_barrier.py", "bench_persistent_chain.py",
     }
     helps = script_helps(scripts)
     # rolling_variants hands the flags it does not take to bench_rolling.
@@ -349,6 +352,70 @@ def test_grid_barrier_refuses_an_unknown_kind_and_a_single_program():
         barrier_kernel("ring", 8, 1)
     with pytest.raises(ValueError, match="at least 2 programs, got 1"):
         barrier_kernel("flat", 1, 1)
+
+
+def _bf16_rounded_chain(xt0, wt):
+    """Every layer's W^T @ x^T rounded to bf16, the next layer reading the first K rows."""
+    outs, xt = [], xt0
+    for layer in range(wt.shape[0]):
+        outs.append(jnp.dot(wt[layer], xt, preferred_element_type=jnp.float32).astype(xt0.dtype))
+        xt = outs[-1][: xt0.shape[0]]
+    return np.asarray(jnp.stack(outs).astype(jnp.float32))
+
+
+def _within_a_bf16_unit(out, expected):
+    """Equal but where float32 summation order flips a bf16 rounding: by one unit there."""
+    _, exponent = np.frexp(np.maximum(np.abs(out), np.abs(expected)))
+    difference = np.abs(out - expected)
+    assert np.all(difference <= np.ldexp(1.0, exponent - 8)), float(difference.max())
+    assert np.mean(difference == 0) > 0.97
+
+
+def test_persistent_chain_kernels_give_the_chained_products_interpreted():
+    """Interpreted: one swap-AB product (4 programs, the first 128 of x^T's 192 rows read) and
+    the persistent kernel over 3 layers, whose weight ring and reloads of each layer's x^T are
+    checked at one program (the interpreter has no semaphores, so no barrier), each against
+    XLA's products rounded to bf16."""
+    from jax.experimental.pallas import mosaic_gpu as plgpu
+
+    kx, kw = jax.random.split(jax.random.key(3))
+    xt = jax.random.normal(kx, (192, 16)).astype(jnp.bfloat16)
+    wt = (jax.random.normal(kw, (2, 256, 128)) / 12).astype(jnp.bfloat16)  # [L, N, K]
+    chain_xt = xt[:64]
+    chain_wt = (jax.random.normal(kw, (3, 64, 64)) / 8).astype(jnp.bfloat16)
+    with plgpu.force_gpu_interpret_mode(plgpu.InterpretGPUParams()):
+        product = np.asarray(swapped_product(xt, wt, 1, depth=32, stages=2).astype(jnp.float32))
+        chain = np.asarray(persistent_chain(chain_xt, chain_wt, depth=32, stages=2, barrier=False).astype(jnp.float32))
+    expected = np.asarray(jnp.dot(wt[1], xt[:128], preferred_element_type=jnp.float32).astype(jnp.bfloat16).astype(jnp.float32))
+    assert product.shape == (256, 16)
+    _within_a_bf16_unit(product, expected)
+    assert chain.shape == (3, 64, 16)
+    _within_a_bf16_unit(chain, _bf16_rounded_chain(chain_xt, chain_wt))
+    assert not np.allclose(chain[2], chain[1])  # each layer wrote its own product
+
+
+def test_persistent_chain_refuses_what_it_cannot_tile():
+    with pytest.raises(ValueError, match="is not DEPTHxSTAGES"):
+        parse_tiling("256-4")
+    with pytest.raises(ValueError, match="at least 2 stages"):
+        parse_tiling("256x1")
+    xt = jnp.zeros((128, 16), jnp.bfloat16)
+    with pytest.raises(ValueError, match="N = 100 must be a multiple of 64"):
+        persistent_chain(xt, jnp.zeros((2, 100, 128), jnp.bfloat16), depth=64, stages=2)
+    with pytest.raises(ValueError, match="need K = 128 <= N"):
+        persistent_chain(xt, jnp.zeros((2, 64, 128), jnp.bfloat16), depth=64, stages=2)
+
+
+def test_bench_persistent_chain_lowers_every_chain_for_cuda_without_a_gpu(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    run_script(
+        "bench_persistent_chain.py", "--layers", "2", "--width", "128", "--columns", "256",
+        "--tilings", "64x2,128x3", "--results", str(results),
+    )
+    (table,) = tables(results.read_text())
+    assert [(row["chain"], row["wall ms"]) for row in table] == [
+        (name, "lowered") for name in ("xla", "kernels 64x2", "persistent 64x2", "kernels 128x3", "persistent 128x3")
+    ]
 
 
 def test_bench_decode_gemms_checks_each_kernel_then_reports_ratios(tmp_path):
