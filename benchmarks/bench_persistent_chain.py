@@ -22,7 +22,10 @@ are carried transposed ([features, 16]).
               looping over the layers. A layer's weight loads are issued before its barrier
               (they wait on nothing); its barrier (a flat count, `bench_grid_barrier`'s) waits
               for every program to have written the layer before, then the program loads x^T
-              (its first K rows) and runs its MMAs.
+              (its first K rows) and runs its MMAs;
+  persistent, loads warpgroup  the same with a second warpgroup that streams the weights of
+              every layer through the ring (`persistent_chain_ws`), so that their loads do not
+              stop while the compute warpgroup stores a layer and waits at its barrier.
 
 Printed: the wall per call (polled ready, median and P95), the GPU span (first kernel's start to
 last kernel's end, a profile of `--profile-calls` calls), the weights' bytes over the span, and
@@ -112,6 +115,63 @@ def swapped_product(xt: jax.Array, wt: jax.Array, layer: int, *, depth: int, sta
     )(xt, wt)
 
 
+def _check_chain(xt0, wt, depth: int, barrier: bool, what: str) -> int:
+    """The programs of a persistent chain over xt0 [K, R] and wt [L, N, K]: N / 64, all resident
+    at once (one an SM)."""
+    k, r = xt0.shape
+    _, n, k2 = wt.shape
+    _check(k2, n, depth, what)
+    if k2 != k or n < k:
+        raise ValueError(f"{what}: x^T is [{k}, {r}], the weights [L, {n}, {k2}]: need K = {k2} <= N")
+    programs = n // BLOCK
+    cores = getattr(jax.devices()[0], "core_count", None)
+    if barrier and cores and programs > cores:
+        # a program not yet resident would never arrive, and the others would wait for it forever
+        raise ValueError(f"{what}: {programs} programs need as many SMs at once; the GPU has {cores}")
+    return programs
+
+
+def _load_x(xt0_gmem, out_gmem, x_smem, arrived, layer, k: int) -> None:
+    """Layer `layer`'s x^T into x_smem: xt0, or the first K rows of the layer before's product."""
+    @pl.when(layer == 0)
+    def _():
+        plgpu.copy_gmem_to_smem(xt0_gmem, x_smem, arrived)
+
+    @pl.when(layer > 0)
+    def _():
+        plgpu.copy_gmem_to_smem(out_gmem.at[layer - 1, pl.ds(0, k)], x_smem, arrived)
+
+    plgpu.barrier_wait(arrived)
+
+
+def _store_and_signal(value, o_smem, out_gmem, layer, j, written) -> None:
+    """Program j's rows of layer `layer`'s product into GMEM, then (with a barrier) its arrival."""
+    o_smem[...] = value.astype(o_smem.dtype)
+    plgpu.commit_smem()
+    plgpu.copy_smem_to_gmem(o_smem, out_gmem.at[layer, pl.ds(j * BLOCK, BLOCK)])
+    plgpu.wait_smem_to_gmem(0, wait_read_only=False)  # in GMEM before the arrival
+    if written is not None:
+        plgpu.semaphore_signal(written, 1, memory_scope="gpu")
+
+
+def _chain_kernel(body, xt0, rows, layers: int, scratch=(), **threads):
+    """The persistent kernel of `body`(xt0, the weight rows [L N, K], out [L, N, R], x_smem [K, R],
+    o_smem [64, R], x's barrier, *scratch) over N / 64 programs."""
+    (k, r), n = xt0.shape, rows.shape[0] // layers
+    return plgpu.kernel(
+        body,
+        out_type=jax.ShapeDtypeStruct((layers, n, r), xt0.dtype),
+        scratch_types=[
+            plgpu.SMEM((k, r), xt0.dtype), plgpu.SMEM((BLOCK, r), xt0.dtype), plgpu.Barrier(num_arrivals=1),
+            *scratch,
+        ],
+        grid=(n // BLOCK,),
+        grid_names=("n",),
+        compiler_params=_compiler_params(),
+        **threads,
+    )(xt0, rows)
+
+
 def persistent_chain(xt0: jax.Array, wt: jax.Array, *, depth: int, stages: int, barrier: bool = True) -> jax.Array:
     """Every layer's product [L, N, R] of the chain from xt0 [K, R] over wt [L, N, K] (layer
     l + 1 reads layer l's first K rows), in one kernel of N / 64 programs, all resident at once
@@ -119,31 +179,14 @@ def persistent_chain(xt0: jax.Array, wt: jax.Array, *, depth: int, stages: int, 
     leaves the grid barriers out: right only for a single program (N = 64), which is how the
     interpreter, which has no semaphores across programs, checks the rest of the kernel."""
     k, r = xt0.shape
-    layers, n, k2 = wt.shape
-    _check(k2, n, depth, "persistent_chain")
-    if k2 != k or n < k:
-        raise ValueError(f"persistent_chain: x^T is [{k}, {r}], the weights [L, {n}, {k2}]: need K = {k2} <= N")
-    steps, programs = k // depth, n // BLOCK
-    cores = getattr(jax.devices()[0], "core_count", None)
-    if barrier and cores and programs > cores:
-        # a program not yet resident would never arrive, and the others would wait for it forever
-        raise ValueError(f"persistent_chain: {programs} programs need as many SMs at once; the GPU has {cores}")
+    layers, n, _ = wt.shape
+    programs = _check_chain(xt0, wt, depth, barrier, "persistent_chain")
+    steps = k // depth
     rows = wt.reshape(layers * n, k)  # program j's rows of layer l: block l * programs + j
 
     def body(xt0_gmem, w_gmem, out_gmem, x_smem, o_smem, x_arrived):
         j = lax.axis_index("n")
         written = pl.get_global(plgpu.SemaphoreType.REGULAR((1,))).at[0] if barrier else None
-
-        def load_x(layer):
-            @pl.when(layer == 0)
-            def _():
-                plgpu.copy_gmem_to_smem(xt0_gmem, x_smem, x_arrived)
-
-            @pl.when(layer > 0)
-            def _():
-                plgpu.copy_gmem_to_smem(out_gmem.at[layer - 1, pl.ds(0, k)], x_smem, x_arrived)
-
-            plgpu.barrier_wait(x_arrived)
 
         def layer_body(layer, carry):
             def product(acc):
@@ -154,7 +197,7 @@ def persistent_chain(xt0: jax.Array, wt: jax.Array, *, depth: int, stages: int, 
                     def _():
                         if barrier:  # every program has written layer - 1: P arrivals a layer
                             plgpu.semaphore_wait(written, programs * layer, decrement=False, memory_scope="gpu")
-                        load_x(layer)
+                        _load_x(xt0_gmem, out_gmem, x_smem, x_arrived, layer, k)
 
                     plgpu.wgmma(acc, w_smem, x_smem.at[pl.ds(s * depth, depth)])
                     plgpu.wgmma_wait(0)
@@ -168,24 +211,81 @@ def persistent_chain(xt0: jax.Array, wt: jax.Array, *, depth: int, stages: int, 
                 return acc[...]
 
             value = pl.run_scoped(product, plgpu.ACC((BLOCK, r)))
-            o_smem[...] = value.astype(o_smem.dtype)
-            plgpu.commit_smem()
-            plgpu.copy_smem_to_gmem(o_smem, out_gmem.at[layer, pl.ds(j * BLOCK, BLOCK)])
-            plgpu.wait_smem_to_gmem(0, wait_read_only=False)  # written to GMEM before the signal
-            if barrier:
-                plgpu.semaphore_signal(written, 1, memory_scope="gpu")
+            _store_and_signal(value, o_smem, out_gmem, layer, j, written)
             return carry
 
         lax.fori_loop(0, layers, layer_body, 0)
 
-    return plgpu.kernel(
-        body,
-        out_type=jax.ShapeDtypeStruct((layers, n, r), xt0.dtype),
-        scratch_types=[plgpu.SMEM((k, r), xt0.dtype), plgpu.SMEM((BLOCK, r), xt0.dtype), plgpu.Barrier(num_arrivals=1)],
-        grid=(programs,),
-        grid_names=("n",),
-        compiler_params=_compiler_params(),
-    )(xt0, rows)
+    return _chain_kernel(body, xt0, rows, layers)
+
+
+def persistent_chain_ws(xt0: jax.Array, wt: jax.Array, *, depth: int, stages: int, barrier: bool = True) -> jax.Array:
+    """`persistent_chain` with a warpgroup of its own for the weights: it streams every layer's
+    steps into a ring of `stages` slots, each slot's next load waiting only until the compute
+    warpgroup has consumed it, so that the loads run on across the layers' stores and barriers
+    (in `persistent_chain` a layer's loads are issued when the layer before has been stored)."""
+    k, r = xt0.shape
+    layers, n, _ = wt.shape
+    programs = _check_chain(xt0, wt, depth, barrier, "persistent_chain_ws")
+    steps = k // depth
+    rows = wt.reshape(layers * n, k)
+
+    def body(xt0_gmem, w_gmem, out_gmem, x_smem, o_smem, x_arrived, w_smem, loaded, consumed):
+        j = lax.axis_index("n")
+        written = pl.get_global(plgpu.SemaphoreType.REGULAR((1,))).at[0] if barrier else None
+
+        @pl.when(lax.axis_index("wg") == 1)
+        def _():
+            def issue(g, carry):
+                slot = g % stages
+
+                @pl.when(g >= stages)
+                def _():
+                    plgpu.barrier_wait(consumed.at[slot])
+
+                block = (g // steps) * programs + j
+                plgpu.copy_gmem_to_smem(
+                    w_gmem.at[pl.ds(block * BLOCK, BLOCK), pl.ds((g % steps) * depth, depth)],
+                    w_smem.at[slot], loaded.at[slot],
+                )
+                return carry
+
+            lax.fori_loop(0, layers * steps, issue, 0)
+            # the last loads' consumptions: every arrival is waited for before the barriers go
+            for g in range(max(layers * steps - stages, 0), layers * steps):
+                plgpu.barrier_wait(consumed.at[g % stages])
+
+        @pl.when(lax.axis_index("wg") == 0)
+        def _():
+            def layer_body(layer, carry):
+                if barrier:
+                    plgpu.semaphore_wait(written, programs * layer, decrement=False, memory_scope="gpu")
+                _load_x(xt0_gmem, out_gmem, x_smem, x_arrived, layer, k)
+
+                def product(acc):
+                    def step(s, c):
+                        slot = (layer * steps + s) % stages
+                        plgpu.barrier_wait(loaded.at[slot])
+                        plgpu.wgmma(acc, w_smem.at[slot], x_smem.at[pl.ds(s * depth, depth)])
+                        plgpu.wgmma_wait(0)
+                        plgpu.barrier_arrive(consumed.at[slot])
+                        return c
+
+                    lax.fori_loop(0, steps, step, 0)
+                    return acc[...]
+
+                value = pl.run_scoped(product, plgpu.ACC((BLOCK, r)))
+                _store_and_signal(value, o_smem, out_gmem, layer, j, written)
+                return carry
+
+            lax.fori_loop(0, layers, layer_body, 0)
+
+    ring = [
+        plgpu.SMEM((stages, BLOCK, depth), wt.dtype),
+        plgpu.Barrier(num_arrivals=1, num_barriers=stages),
+        plgpu.Barrier(num_arrivals=1, num_barriers=stages),
+    ]
+    return _chain_kernel(body, xt0, rows, layers, ring, num_threads=2, thread_name="wg")
 
 
 def xla_chain(x, w, wt):
@@ -204,9 +304,9 @@ def kernels_chain(x, w, wt, *, depth: int, stages: int):
     return xt[:k].T
 
 
-def persistent(x, w, wt, *, depth: int, stages: int):
+def persistent(x, w, wt, *, depth: int, stages: int, chain=persistent_chain):
     k = x.shape[1]
-    return persistent_chain(x.T, wt, depth=depth, stages=stages)[-1, :k].T
+    return chain(x.T, wt, depth=depth, stages=stages)[-1, :k].T
 
 
 def call_spans_us(events: list[dict]) -> list[float]:
@@ -245,6 +345,9 @@ def main(argv=None) -> None:
     for depth, stages in tilings:
         variants[f"kernels {depth}x{stages}"] = functools.partial(kernels_chain, depth=depth, stages=stages)
         variants[f"persistent {depth}x{stages}"] = functools.partial(persistent, depth=depth, stages=stages)
+        variants[f"persistent, loads warpgroup {depth}x{stages}"] = functools.partial(
+            persistent, depth=depth, stages=stages, chain=persistent_chain_ws
+        )
 
     rows, reference = [], None
     for name, chain in variants.items():

@@ -450,9 +450,10 @@ case $part in
         ;;
     PC)  # chained decode products (the MLP's first, 16 MB a layer, 18 layers): XLA's dots, one
         # swap-AB Mosaic kernel a product, and one persistent kernel for the chain whose weight
-        # loads run ahead of its grid barriers, over two tilings (about 120 s)
+        # loads run ahead of its grid barriers (issued by its one warpgroup, or streamed by a
+        # warpgroup of their own), over two tilings (about 150 s)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step chain 150 bench_persistent_chain.py --tilings 256x4,128x6 --repeats 300 --results "$out/chain.md"
+        step chain 200 bench_persistent_chain.py --tilings 256x4,128x6 --repeats 300 --results "$out/chain.md"
         ;;
     GC)  # the GeGLU kernel's tilings: at 6da572d and e80f002 clusters of 2 sharing x tiles by
         # TMA multicast were 1.01x-1.03x its time (L2 is not its limit). Next, each compute

@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 BENCHMARKS = REPO / "benchmarks"
 sys.path.insert(0, str(BENCHMARKS))
 from bench_grid_barrier import barrier_kernel  # noqa: E402
-from bench_persistent_chain import parse_tiling, persistent_chain, swapped_product  # noqa: E402
+from bench_persistent_chain import parse_tiling, persistent_chain, persistent_chain_ws, swapped_product  # noqa: E402
 from bench_prefill_graphs import parse_variant as parse_option_variant  # noqa: E402
 from rolling_variants import parse_variant  # noqa: E402
 
@@ -373,8 +373,8 @@ def _within_a_bf16_unit(out, expected):
 
 def test_persistent_chain_kernels_give_the_chained_products_interpreted():
     """Interpreted: one swap-AB product (4 programs, the first 128 of x^T's 192 rows read) and
-    the persistent kernel over 3 layers, whose weight ring and reloads of each layer's x^T are
-    checked at one program (the interpreter has no semaphores, so no barrier), each against
+    both persistent kernels over 3 layers, whose weight rings and reloads of each layer's x^T
+    are checked at one program (the interpreter has no semaphores, so no barrier), each against
     XLA's products rounded to bf16."""
     from jax.experimental.pallas import mosaic_gpu as plgpu
 
@@ -386,12 +386,15 @@ def test_persistent_chain_kernels_give_the_chained_products_interpreted():
     with plgpu.force_gpu_interpret_mode(plgpu.InterpretGPUParams()):
         product = np.asarray(swapped_product(xt, wt, 1, depth=32, stages=2).astype(jnp.float32))
         chain = np.asarray(persistent_chain(chain_xt, chain_wt, depth=32, stages=2, barrier=False).astype(jnp.float32))
+        # 4 steps a layer through 3 slots: the loads warpgroup's ring wraps within and across layers
+        ring = np.asarray(persistent_chain_ws(chain_xt, chain_wt, depth=16, stages=3, barrier=False).astype(jnp.float32))
     expected = np.asarray(jnp.dot(wt[1], xt[:128], preferred_element_type=jnp.float32).astype(jnp.bfloat16).astype(jnp.float32))
     assert product.shape == (256, 16)
     _within_a_bf16_unit(product, expected)
     assert chain.shape == (3, 64, 16)
     _within_a_bf16_unit(chain, _bf16_rounded_chain(chain_xt, chain_wt))
     assert not np.allclose(chain[2], chain[1])  # each layer wrote its own product
+    _within_a_bf16_unit(ring, _bf16_rounded_chain(chain_xt, chain_wt))
 
 
 def test_persistent_chain_refuses_what_it_cannot_tile():
@@ -414,7 +417,10 @@ def test_bench_persistent_chain_lowers_every_chain_for_cuda_without_a_gpu(tmp_pa
     )
     (table,) = tables(results.read_text())
     assert [(row["chain"], row["wall ms"]) for row in table] == [
-        (name, "lowered") for name in ("xla", "kernels 64x2", "persistent 64x2", "kernels 128x3", "persistent 128x3")
+        (name, "lowered") for name in (
+            "xla", *(f"{kind} {tiling}" for tiling in ("64x2", "128x3")
+                     for kind in ("kernels", "persistent", "persistent, loads warpgroup"))
+        )
     ]
 
 
