@@ -41,6 +41,7 @@
 # turns (about 330 s). Part PA: that kernel's tilings alone and in the prefill (about 550 s).
 # Part AC: the goal rows with pi05_droid's masked camera left out of the prefix, against all three.
 # Part GB: a grid-wide barrier's cost inside one Mosaic GPU kernel (`bench_grid_barrier.py`).
+# Part CS: the step under each CUDA context scheduling flag (TF_CUDA_PLATFORM_GPU_DEVICE_SCHEDULE).
 # Part PC: 18 chained decode products as one kernel each against one persistent kernel that
 # streams their weights ahead of its grid barriers (`bench_persistent_chain.py`).
 # Part GC: the GeGLU kernel's tilings (clusters of 2 sharing x tiles, MMAs left in flight),
@@ -51,13 +52,13 @@
 # device tool brings back 8 files at most: part P's per-step logs made 11, and its first table
 # stayed behind).
 #
-#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|AC|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|PC|Q|T|U|V|X|Y
+#   RAVEL_COMMIT=<hash> bash benchmarks/gpu_plan.sh OUT_DIR A|AC|B|C|CS|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|PC|Q|T|U|V|X|Y
 #
 # Run from the repository root (the device tool's copy of the working tree has no .git, so the
 # commit comes in RAVEL_COMMIT). Tables go to OUT_DIR/*.md, in RESULTS.md's format.
 set -o pipefail
-out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|AC|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|PC|Q|T|U|V|X|Y}")
-part=${2:?usage: gpu_plan.sh OUT_DIR A|AC|B|C|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|PC|Q|T|U|V|X|Y}
+out=$(realpath -m "${1:?usage: gpu_plan.sh OUT_DIR A|AC|B|C|CS|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|PC|Q|T|U|V|X|Y}")
+part=${2:?usage: gpu_plan.sh OUT_DIR A|AC|B|C|CS|D|E|F|G|GB|GC|H|I|J|K|L|M|N|O|P|PA|PC|Q|T|U|V|X|Y}
 cd "$(dirname "$0")"
 export PYTHONPATH=$PWD/..:$PWD TF_CPP_MIN_LOG_LEVEL=2 PYTHONUNBUFFERED=1
 export RAVEL_COMMIT=${RAVEL_COMMIT:-unknown}
@@ -447,6 +448,25 @@ case $part in
         # persistent decode layer (about 5 barriers a layer, 90 a step) is written (about 60 s)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
         step barrier 100 bench_grid_barrier.py --barriers 0,1,10,100,1000 --results "$out/barrier.md"
+        ;;
+    CS)  # the CUDA context's scheduling flag (XLA reads TF_CUDA_PLATFORM_GPU_DEVICE_SCHEDULE:
+        # spin, yield or blocking_sync; unset, auto, which spins with one context on 16 cores). A
+        # result is marked ready by a host function that the driver's own thread runs after the
+        # last kernel (README, "after the last kernel"): does the flag change how soon? The step
+        # rows under each flag in turns over two rounds, polled (about 300 s)
+        nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
+        limit=150
+        for round in 1 2; do
+            step schedule_auto $limit bench_rolling.py --layout serving --attention pallas_layers --wait poll \
+                --repeats 300 --rows rolling_step,rolling_step_table --label "auto, round $round" \
+                --results "$out/schedule.md"
+            limit=90
+            for flag in spin blocking_sync; do
+                TF_CUDA_PLATFORM_GPU_DEVICE_SCHEDULE=$flag step "schedule_$flag" 90 bench_rolling.py --layout serving \
+                    --attention pallas_layers --wait poll --repeats 300 --rows rolling_step,rolling_step_table \
+                    --label "$flag, round $round" --results "$out/schedule.md"
+            done
+        done
         ;;
     PC)  # chained decode products (the MLP's first, 16 MB a layer, 18 layers): XLA's dots, one
         # swap-AB Mosaic kernel a product, and one persistent kernel for the chain whose weight
