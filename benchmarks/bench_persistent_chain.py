@@ -2,7 +2,7 @@
 
 Why: at 10-16 token rows a decode product reads a whole weight matrix to make a few rows, and a
 kernel of a few microseconds does not stream it at the card's bandwidth. On an H200
-(benchmarks/RESULTS.md, "part AC, part GB and a Mosaic GPU decode product") one 16 MB product
+(benchmarks/RESULTS.md, "a Mosaic GPU decode product launched early") one 16 MB product
 took 9.0 us as a Mosaic kernel and 8.9 as XLA's GEMM, 1.85 TB/s of the card's 4.8. Launching
 each kernel early with its weights prefetched into L2 made the chains slower. A grid-wide
 barrier costs 0.84 us. So this measures whether one persistent kernel can stream the weights of
