@@ -207,8 +207,11 @@ def test_internal_error_closes_only_that_connection():
     sessions = iter([FailingSession(), EchoSession()])
     before = set(threading.enumerate())
     server = PolicyServer(lambda: next(sessions), {"mode": "test"}).start()
+    # No client keepalive thread (websockets starts one a connection and it ends a moment after
+    # the close), so that the threads compared at the end are the server's.
+    quiet = dict(ping_interval=None)
     try:
-        with connect(f"ws://127.0.0.1:{server.port}") as ws:
+        with connect(f"ws://127.0.0.1:{server.port}", **quiet) as ws:
             assert unpackb(ws.recv(timeout=WAIT_S)) == {"mode": "test"}
             ws.send(packb({"state": np.ones(2)}))
             reply = ws.recv(timeout=WAIT_S)
@@ -216,7 +219,7 @@ def test_internal_error_closes_only_that_connection():
             with pytest.raises(websockets.ConnectionClosed) as closed:
                 ws.recv(timeout=WAIT_S)
             assert closed.value.rcvd.code == 1011
-        with connect(f"ws://127.0.0.1:{server.port}") as ws:
+        with connect(f"ws://127.0.0.1:{server.port}", **quiet) as ws:
             ws.recv(timeout=WAIT_S)
             ws.send(packb({"state": np.arange(3.0)}))
             np.testing.assert_array_equal(unpackb(ws.recv(timeout=WAIT_S))["actions"], [0.0, 2.0, 4.0])
