@@ -41,11 +41,11 @@ import argparse
 import functools
 import re
 import tempfile
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from bench_rolling import timed
 from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
@@ -360,13 +360,7 @@ def main(argv=None) -> None:
         out = np.asarray(fn(x, w, wt).astype(jnp.float32))
         reference = out if reference is None else reference
         difference = float(np.max(np.abs(out - reference)) / np.max(np.abs(reference)))
-        for _ in range(10):
-            spin_until_ready(fn(x, w, wt))
-        walls = []
-        for _ in range(args.repeats):
-            start = time.perf_counter()
-            spin_until_ready(fn(x, w, wt))
-            walls.append((time.perf_counter() - start) * 1e3)
+        walls = timed(lambda: spin_until_ready(fn(x, w, wt)), args.repeats, warmup=10)
         trace_dir = tempfile.mkdtemp()
         with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
             for _ in range(args.profile_calls):
