@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from mosaic_checks import bf16_unit, interpreted
 
 REPO = Path(__file__).resolve().parents[1]
 BENCHMARKS = REPO / "benchmarks"
@@ -365,9 +366,8 @@ def _bf16_rounded_chain(xt0, wt):
 
 def _within_a_bf16_unit(out, expected):
     """Equal but where float32 summation order flips a bf16 rounding: by one unit there."""
-    _, exponent = np.frexp(np.maximum(np.abs(out), np.abs(expected)))
     difference = np.abs(out - expected)
-    assert np.all(difference <= np.ldexp(1.0, exponent - 8)), float(difference.max())
+    assert np.all(difference <= bf16_unit(np.maximum(np.abs(out), np.abs(expected)))), float(difference.max())
     assert np.mean(difference == 0) > 0.97
 
 
@@ -376,14 +376,12 @@ def test_persistent_chain_kernels_give_the_chained_products_interpreted():
     both persistent kernels over 3 layers, whose weight rings and reloads of each layer's x^T
     are checked at one program (the interpreter has no semaphores, so no barrier), each against
     XLA's products rounded to bf16."""
-    from jax.experimental.pallas import mosaic_gpu as plgpu
-
     kx, kw = jax.random.split(jax.random.key(3))
     xt = jax.random.normal(kx, (192, 16)).astype(jnp.bfloat16)
     wt = (jax.random.normal(kw, (2, 256, 128)) / 12).astype(jnp.bfloat16)  # [L, N, K]
     chain_xt = xt[:64]
     chain_wt = (jax.random.normal(kw, (3, 64, 64)) / 8).astype(jnp.bfloat16)
-    with plgpu.force_gpu_interpret_mode(plgpu.InterpretGPUParams()):
+    with interpreted():
         product = np.asarray(swapped_product(xt, wt, 1, depth=32, stages=2).astype(jnp.float32))
         chain = np.asarray(persistent_chain(chain_xt, chain_wt, depth=32, stages=2, barrier=False).astype(jnp.float32))
         # 4 steps a layer through 3 slots: the loads warpgroup's ring wraps within and across layers

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
-from jax.experimental.pallas import mosaic_gpu as plgpu
+from mosaic_checks import bf16_unit, interpreted
 from test_rolling import random_observation
 
 from ravel_jax.config import GemmaConfig, fixture_config
@@ -158,18 +158,6 @@ def test_kernel_path_converts_one_layer_of_a_float32_stack_not_the_whole_stack()
     assert (128, 256) not in bf16 and (1, 128, 256) not in bf16 and (3, 128, 256) not in bf16
 
 
-def _interpreted():
-    """Pallas's GPU interpret mode: Mosaic GPU kernels run on the CPU, threads, shared memory
-    and barriers simulated."""
-    return plgpu.force_gpu_interpret_mode(plgpu.InterpretGPUParams())
-
-
-def _bf16_unit(values: np.ndarray) -> np.ndarray:
-    """One unit in the last place of bfloat16 (8 significant bits) at each |value|."""
-    _, exponent = np.frexp(np.abs(values))
-    return np.ldexp(1.0, exponent - 8)
-
-
 @pytest.mark.parametrize(
     "rows, tiling",
     [
@@ -181,7 +169,7 @@ def _bf16_unit(values: np.ndarray) -> np.ndarray:
         (300, Tiling(programs=3, delay=1)),  # one MMA left in flight, its slot released a step late
     ],
 )
-def test_kernel_is_the_gemm_and_geglu_within_one_bf16_unit(rows, tiling):
+def test_kernel_is_the_gemm_and_geglu_within_onebf16_unit(rows, tiling):
     """The kernel against XLA's product rounded to bf16 and GeGLU in float32, for layer 1 of a
     two-layer stack read in place: equal but where the products' summation order flips the
     rounding of a gate or up value, and there by at most that flip carried through GeGLU (the
@@ -189,7 +177,7 @@ def test_kernel_is_the_gemm_and_geglu_within_one_bf16_unit(rows, tiling):
     kx, kw = jax.random.split(jax.random.key(0))
     x = jax.random.normal(kx, (rows, 128)).astype(jnp.bfloat16)
     gate_up = (0.1 * jax.random.normal(kw, (2, 128, 256))).astype(jnp.bfloat16)  # F = 2 blocks of 64
-    with _interpreted():
+    with interpreted():
         out = np.asarray(geglu_gemm(x, interleave_gate_up(gate_up, tiling.block), 1, tiling=tiling).astype(jnp.float32))
     product = jnp.dot(x, gate_up[1], preferred_element_type=jnp.float32).astype(jnp.bfloat16).astype(jnp.float32)
     gate, up = jnp.split(product, 2, axis=-1)
@@ -197,9 +185,9 @@ def test_kernel_is_the_gemm_and_geglu_within_one_bf16_unit(rows, tiling):
     assert out.shape == (rows, 128)
     gate, up = np.asarray(gate), np.asarray(up)
     gelu = np.asarray(jax.nn.gelu(gate, approximate=True))
-    flip = 1.13 * _bf16_unit(gate) * np.abs(up) + np.abs(gelu) * _bf16_unit(up)
+    flip = 1.13 * bf16_unit(gate) * np.abs(up) + np.abs(gelu) * bf16_unit(up)
     difference = np.abs(out - expected)
-    assert np.all(difference <= flip + _bf16_unit(np.maximum(np.abs(out), np.abs(expected))))
+    assert np.all(difference <= flip + bf16_unit(np.maximum(np.abs(out), np.abs(expected))))
     assert np.mean(difference == 0) > 0.99
 
 
@@ -229,7 +217,7 @@ def test_kernel_path_gives_a_float32_stack_the_bfloat16_stacks_values():
     mlp.geglu_tiling = Tiling(programs=2)
     stack = (0.1 * jax.random.normal(jax.random.key(1), (3, 128, 256))).astype(jnp.bfloat16)
     x = jax.random.normal(jax.random.key(2), (1, 5, 128)).astype(jnp.bfloat16)
-    with _interpreted():
+    with interpreted():
         from_f32 = mlp(x, (stack.astype(jnp.float32), 1))
         from_bf16 = mlp(x, (stack, 1))
     np.testing.assert_array_equal(np.asarray(from_f32.astype(jnp.float32)), np.asarray(from_bf16.astype(jnp.float32)))
@@ -250,7 +238,7 @@ def test_cublas_geglu_prefill_is_cublas_within_bf16_drift(model):
     kernel = RollingPolicy(served, config, "stacked", prefill_gemms="cublas_geglu")
     obs = random_observation(model.config, 3)
     expected = plain.encode_context(plain.params, obs)
-    with _interpreted():
+    with interpreted():
         context = jax.block_until_ready(kernel.encode_context(kernel.params, obs))
     assert jax.tree.structure(context) == jax.tree.structure(expected)
     (cache, mask), (expected_cache, expected_mask) = (jax.tree.leaves(c) for c in (context, expected))
@@ -259,5 +247,5 @@ def test_cublas_geglu_prefill_is_cublas_within_bf16_drift(model):
     assert cache.shape[0] == model.config.vlm.depth  # [layers, ...]
     np.testing.assert_array_equal(cache[0], expected_cache[0])
     difference = np.abs(cache - expected_cache)
-    assert difference.max() <= 4 * _bf16_unit(np.abs(expected_cache).max())
+    assert difference.max() <= 4 * bf16_unit(np.abs(expected_cache).max())
     assert difference.mean() < 0.01 * np.abs(expected_cache).mean()

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
-from jax.experimental.pallas import mosaic_gpu as plgpu
+from mosaic_checks import interpreted
 from test_rolling import random_observation
 
 from ravel_jax.config import GemmaConfig, SiglipConfig, fixture_config
@@ -19,11 +19,6 @@ from ravel_jax.models.prefix_attention import Tiling, prefix_attention
 from ravel_jax.models.serving import to_serving_layout, use_prefix_attention
 from ravel_jax.observation import Observation
 from ravel_jax.rolling import RollingConfig, RollingPolicy
-
-
-def _interpreted():
-    """Pallas's GPU interpret mode: threads, shared memory and barriers simulated on the CPU."""
-    return plgpu.force_gpu_interpret_mode(plgpu.InterpretGPUParams())
 
 
 def _inputs(batch, tokens, heads, head_dim, seed=0):
@@ -67,7 +62,7 @@ def test_kernel_is_openpis_attention_within_its_own_bf16_error(tokens, heads, he
     valid = jnp.asarray(valid)
     exact = _openpi(q, k, v, valid, jnp.float32)
     openpi_error = np.abs(_openpi(q, k, v, valid, jnp.bfloat16) - exact).max()
-    with _interpreted():
+    with interpreted():
         out = jax.jit(lambda *a: prefix_attention(*a, tiling=tiling, registers=False))(q, k, v, valid)
     assert out.shape == q.shape and out.dtype == q.dtype
     error = np.abs(np.asarray(out.astype(jnp.float32)) - exact).max()
@@ -99,7 +94,7 @@ def test_a_padding_query_gets_the_mean_of_all_values_as_in_openpi():
     is uniform over all S keys, valid or not: its output is the mean of v."""
     q, k, v = _inputs(1, 70, 1, 64, seed=3)
     valid = jnp.ones((1, 70), bool).at[0, 60:].set(False)
-    with _interpreted():
+    with interpreted():
         out = np.asarray(prefix_attention(q, k, v, valid, registers=False).astype(jnp.float32))
     mean = np.asarray(v.astype(jnp.float32)).mean(axis=1)[0, 0]
     np.testing.assert_allclose(out[0, 60:, 0], np.broadcast_to(mean, (10, 64)), atol=4e-3)
@@ -145,7 +140,7 @@ def test_the_prefill_through_the_kernel_is_the_einsum_prefill_within_bf16_drift(
     einsum_kv = np.asarray(model.prefill(obs).kv_cache.kv.astype(jnp.float32))
     kernel_model = use_prefix_attention(nnx.merge(*nnx.split(model)))
     kernel_model.PaliGemma.llm.layers.attn.interpret = True
-    with _interpreted():
+    with interpreted():
         kernel_kv = np.asarray(kernel_model.prefill(obs).kv_cache.kv.astype(jnp.float32))
     # Layer 0's keys and values come before any attention: the same bit for bit.
     np.testing.assert_array_equal(kernel_kv[0], einsum_kv[0])
