@@ -48,7 +48,7 @@ from ravel_jax.models import geglu_gemm, grid_dependency, prefix_attention, spar
 from ravel_jax.models.decode_gemms import LAYER_TILINGS, parse_layer_tilings
 from ravel_jax.models.serving import ATTENTION_IMPLEMENTATIONS
 from ravel_jax.observation import Observation
-from ravel_jax.policy import present_cameras
+from ravel_jax.policy import parse_camera_list, present_cameras
 from ravel_jax.ready import spin_until_ready
 from ravel_jax.rolling import (
     PREFILL_ATTENTIONS, PREFILL_COMPILER_OPTIONS, PREFILL_GEMMS, RollingConfig, RollingPolicy, temporal_offset,
@@ -280,7 +280,7 @@ def main(argv=None) -> None:
     parser.add_argument("--small", action="store_true", help="fixture-size model (CPU smoke run)")
     parser.add_argument("--rows", help="comma-separated subset of rows to measure (default: all)")
     parser.add_argument(
-        "--absent-cameras", default="",
+        "--absent-cameras", type=parse_camera_list, default=(),
         help="comma-separated cameras left out of the prefix, as load_policy(absent_cameras=...) "
         "does (pi05_droid's right_wrist_0_rgb, always masked)",
     )
@@ -290,8 +290,7 @@ def main(argv=None) -> None:
 
     rolling_config = RollingConfig(args.slots, args.actions_per_slot)
     model_config = benchmark_model_config(rolling_config.horizon, args.text_tokens, args.small)
-    absent = tuple(filter(None, args.absent_cameras.split(",")))
-    model_config = model_config.replace(image_keys=present_cameras(model_config.image_keys, absent))
+    model_config = model_config.replace(image_keys=present_cameras(model_config.image_keys, args.absent_cameras))
     graphdef, params = random_params(model_config, seed=0)
     model = nnx.merge(graphdef, params)
     policy = RollingPolicy(
@@ -427,7 +426,7 @@ def main(argv=None) -> None:
     parts = [
         f"{policy.prefill_gemms} prefill GEMMs", f"{policy.prefill_attention} prefill attention", kernels_label,
         "results polled (spin_until_ready)" if args.wait == "poll" else "",
-        f"without {', '.join(absent)}" if absent else "", args.label,
+        f"without {', '.join(args.absent_cameras)}" if args.absent_cameras else "", args.label,
     ]
     publish(
         f"Rolling inference latency, {size_label(args.small)} "

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ravel_jax.policy import parse_camera_list
+
 
 def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", nargs="?", help="openpi checkpoint dir (default: bundled)")
@@ -17,7 +19,7 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
         help="openpi's make_bool_mask counts of the dims trained as deltas, e.g. 6,-1,6,-1 for ALOHA",
     )
     parser.add_argument(
-        "--absent-cameras", type=lambda spec: tuple(filter(None, spec.split(","))), default=(),
+        "--absent-cameras", type=parse_camera_list, default=(),
         help="comma-separated cameras of the checkpoint this robot never has (pi05_droid: "
         "right_wrist_0_rgb), left out of the prefix; requests must send them masked or not at all",
     )

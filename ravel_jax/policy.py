@@ -118,6 +118,11 @@ class Policy:
         return {"actions": robot_actions, "policy_timing": {"infer_ms": infer_ms}}
 
 
+def parse_camera_list(spec: str) -> tuple[str, ...]:
+    """'a,b' -> ('a', 'b'): a command line's comma-separated camera names, empty names dropped."""
+    return tuple(filter(None, spec.split(",")))
+
+
 def present_cameras(image_keys: Sequence[str], absent: Sequence[str]) -> tuple[str, ...]:
     """`image_keys` without the `absent` cameras; each absent one must be among them, once, and
     at least one camera must be left."""

@@ -164,7 +164,7 @@ def test_bench_rolling_measures_every_row_the_plan_asks_for(tmp_path):
     results = tmp_path / "RESULTS.md"
     proc = run_script(
         "bench_rolling.py", "--small", "--layout", "serving", "--rows", rows, "--repeats", "2",
-        "--prefill-repeats", "1", "--results", str(results),
+        "--prefill-repeats", "1", "--absent-cameras", "right_wrist_0_rgb", "--results", str(results),
     )
     text = results.read_text()
     # Each measured row is reported as it finishes, in the order asked for (a run killed at its
@@ -172,6 +172,7 @@ def test_bench_rolling_measures_every_row_the_plan_asks_for(tmp_path):
     progress = re.findall(r"^(\w+): median ([\d.]+) ms, P95 [\d.]+ ms \(\d+ s with compiles\)$", proc.stderr, re.M)
     assert [name for name, _ in progress] == [r for r in rows.split(",") if r != "first_action_full"]
     assert "commit test" in text
+    assert "without right_wrist_0_rgb" in text
     (table,) = tables(text)
     by_name = {row["what"]: row for row in table}
     assert set(by_name) == set(rows.split(","))
