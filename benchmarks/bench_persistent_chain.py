@@ -28,7 +28,8 @@ are carried transposed ([features, 16]).
               stop while the compute warpgroup stores a layer and waits at its barrier.
 
 Printed: the wall per call (polled ready, median and P95), the GPU span (first kernel's start to
-last kernel's end, a profile of `--profile-calls` calls), the weights' bytes over the span, and
+last kernel's end) and busy time (the union of the kernels' times) over a profile of
+`--profile-calls` calls, the weights' bytes over the busy time, and
 each variant's largest difference to XLA's output relative to its largest value. Without a GPU
 the kernels are lowered for CUDA only (the interpreter has no semaphores across programs).
 
@@ -49,14 +50,13 @@ from bench_rolling import timed
 from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
-from profile_rolling import gpu_kernel_events
+from profile_rolling import busy_time_us, gpu_kernel_events
 from report import markdown_table, provenance, publish
 
 from ravel_jax.ready import spin_until_ready
 
 BLOCK = 64  # weight rows per program: the warpgroup MMA's M
 ROWS = 16  # token rows, the MMA's N (10 at pi0.5's batch 1, zero rows past them)
-CALL_GAP_US = 15.0  # kernels further apart than this in a profile belong to different calls
 
 
 def parse_tiling(text: str) -> tuple[int, int]:
@@ -309,18 +309,19 @@ def persistent(x, w, wt, *, depth: int, stages: int, chain=persistent_chain):
     return chain(x.T, wt, depth=depth, stages=stages)[-1, :k].T
 
 
-def call_spans_us(events: list[dict]) -> list[float]:
-    """Each call's GPU span (first kernel's start to last kernel's end) among profiled kernel
-    events, calls told apart by gaps of more than CALL_GAP_US."""
-    spans, start, end = [], None, None
-    for event in sorted(events, key=lambda e: e["ts"]):
-        if start is not None and event["ts"] > end + CALL_GAP_US:
-            spans.append(end - start)
-            start = None
-        if start is None:
-            start, end = event["ts"], event["ts"] + event["dur"]
-        end = max(end, event["ts"] + event["dur"])
-    return spans + ([end - start] if start is not None else [])
+def per_call_us(events: list[dict], calls: int) -> tuple[float, float]:
+    """The median over `calls` profiled calls of each call's GPU span (its first kernel's start
+    to its last kernel's end) and of its kernels' busy time (the union of their intervals), in
+    us. Each call launches the same kernels, so the time-ordered events split into `calls`
+    equal runs; a gap between kernels does not tell calls apart (the host may leave the GPU idle
+    for tens of us between one call's kernels)."""
+    if not events or len(events) % calls:
+        raise ValueError(f"{len(events)} kernel events do not split evenly into {calls} profiled calls")
+    ordered = sorted(events, key=lambda e: e["ts"])
+    size = len(ordered) // calls
+    groups = [ordered[i : i + size] for i in range(0, len(ordered), size)]
+    spans = [max(e["ts"] + e["dur"] for e in group) - group[0]["ts"] for group in groups]
+    return float(np.median(spans)), float(np.median([busy_time_us(group) for group in groups]))
 
 
 def main(argv=None) -> None:
@@ -354,7 +355,7 @@ def main(argv=None) -> None:
         fn = jax.jit(chain)
         if not on_gpu:
             fn.trace(x, w, wt).lower(lowering_platforms=("cuda",))
-            rows.append([name, "lowered", "", "", "", "", ""])
+            rows.append([name, "lowered", "", "", "", "", "", ""])
             print(f"{name}: lowered for CUDA", flush=True)
             continue
         out = np.asarray(fn(x, w, wt).astype(jnp.float32))
@@ -366,20 +367,22 @@ def main(argv=None) -> None:
             for _ in range(args.profile_calls):
                 jax.block_until_ready(fn(x, w, wt))
         events = gpu_kernel_events(trace_dir)
-        span = float(np.median(call_spans_us(events)))
+        span, busy = per_call_us(events, args.profile_calls)
         rows.append([
-            name, f"{np.median(walls):.3f}", f"{np.percentile(walls, 95):.3f}", f"{span:.1f}",
-            f"{len(events) / args.profile_calls:.0f}", f"{weight_bytes / span / 1e6:.2f}", f"{difference:.1e}",
+            name, f"{np.median(walls):.3f}", f"{np.percentile(walls, 95):.3f}", f"{span:.1f}", f"{busy:.1f}",
+            f"{len(events) / args.profile_calls:.0f}", f"{weight_bytes / busy / 1e6:.2f}", f"{difference:.1e}",
         ])
         print(" | ".join(rows[-1]), flush=True)
     publish(
         f"Chained decode products: one kernel each against one persistent kernel, {args.layers} layers",
         f"{provenance()}; x [{ROWS}, {args.width}] @ W [{args.width}, {args.columns}] a layer, bf16, the next "
         f"layer reading the first {args.width} columns ({weight_bytes / 1e6:.0f} MB of weights a call); wall: "
-        f"median and P95 of {args.repeats} calls polled ready; GPU span: median over a profile of "
-        f"{args.profile_calls} calls; difference: the largest to XLA's output over its largest value.",
+        f"median and P95 of {args.repeats} calls polled ready; GPU span (a call's first kernel's start to its "
+        f"last kernel's end) and busy (the union of its kernels' times): medians over a profile of "
+        f"{args.profile_calls} calls; TB/s: the weights over busy; difference: the largest to XLA's output "
+        f"over its largest value.",
         markdown_table(
-            ["chain", "wall ms:", "P95 ms:", "GPU span us:", "kernels:", "TB/s:", "difference:"], rows
+            ["chain", "wall ms:", "P95 ms:", "GPU span us:", "busy us:", "kernels:", "TB/s:", "difference:"], rows
         ),
         args.results,
     )

@@ -23,7 +23,9 @@ REPO = Path(__file__).resolve().parents[1]
 BENCHMARKS = REPO / "benchmarks"
 sys.path.insert(0, str(BENCHMARKS))
 from bench_grid_barrier import barrier_kernel  # noqa: E402
-from bench_persistent_chain import parse_tiling, persistent_chain, persistent_chain_ws, swapped_product  # noqa: E402
+from bench_persistent_chain import (  # noqa: E402
+    parse_tiling, per_call_us, persistent_chain, persistent_chain_ws, swapped_product,
+)
 from bench_prefill_graphs import parse_variant as parse_option_variant  # noqa: E402
 from rolling_variants import parse_variant  # noqa: E402
 
@@ -394,6 +396,17 @@ def test_persistent_chain_kernels_give_the_chained_products_interpreted():
     _within_a_bf16_unit(chain, _bf16_rounded_chain(chain_xt, chain_wt))
     assert not np.allclose(chain[2], chain[1])  # each layer wrote its own product
     _within_a_bf16_unit(ring, _bf16_rounded_chain(chain_xt, chain_wt))
+
+
+def test_per_call_us_splits_a_profile_by_its_kernel_count_not_by_its_gaps():
+    # Two calls of two kernels; the first call's host left the GPU idle 40 us between them.
+    events = [
+        {"ts": 0.0, "dur": 1.0}, {"ts": 41.0, "dur": 100.0},
+        {"ts": 300.0, "dur": 1.0}, {"ts": 301.0, "dur": 100.0},
+    ]
+    assert per_call_us(events, 2) == (pytest.approx((141 + 101) / 2), pytest.approx(101))
+    with pytest.raises(ValueError, match="3 kernel events do not split evenly into 2 profiled calls"):
+        per_call_us(events[:3], 2)
 
 
 def test_persistent_chain_refuses_what_it_cannot_tile():
