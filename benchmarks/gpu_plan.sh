@@ -333,9 +333,11 @@ case $part in
             --early-release --steps 20 --top 12 --drop-outputs --results "$out/profiles.md"
         ;;
     T)  # the goal rows under pallas_layers on one machine, the full-denoising chunk the
-        # baseline of the ratio column (the prefill runs xla attention under both)
+        # baseline of the ratio column (the prefill runs xla attention under both); results
+        # polled ready, as the action loop and Policy.infer wait for them (since 74c031e; the
+        # runs of this part before ef94913 blocked)
         nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$out/card.txt"
-        step goal 400 bench_rolling.py --layout serving --attention pallas_layers --rows "$rows" \
+        step goal 400 bench_rolling.py --layout serving --attention pallas_layers --wait poll --rows "$rows" \
             --repeats 200 --prefill-repeats 20 --results "$out/goal.md"
         ;;
     X)  # a kept context made XLA re-record the prefill's CUDA graphs every call (3925737's
