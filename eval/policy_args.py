@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-from ravel_jax.policy import parse_camera_list
-
 
 def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", nargs="?", help="openpi checkpoint dir (default: bundled)")
@@ -19,10 +17,16 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
         help="openpi's make_bool_mask counts of the dims trained as deltas, e.g. 6,-1,6,-1 for ALOHA",
     )
     parser.add_argument(
-        "--absent-cameras", type=parse_camera_list, default=(),
+        "--absent-cameras", type=_camera_list, default=(),
         help="comma-separated cameras of the checkpoint this robot never has (pi05_droid: "
         "right_wrist_0_rgb), left out of the prefix; requests must send them masked or not at all",
     )
+
+
+def _camera_list(spec: str) -> tuple[str, ...]:
+    from ravel_jax.policy import parse_camera_list
+
+    return parse_camera_list(spec)
 
 
 def _delta_action_mask(spec: str) -> tuple[bool, ...]:
