@@ -50,7 +50,7 @@ from bench_rolling import timed
 from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
-from profile_rolling import busy_time_us, gpu_kernel_events
+from profile_rolling import busy_time_us, call_runs, gpu_kernel_events, run_span_us
 from report import markdown_table, provenance, publish
 
 from ravel_jax.ready import spin_until_ready
@@ -310,18 +310,10 @@ def persistent(x, w, wt, *, depth: int, stages: int, chain=persistent_chain):
 
 
 def per_call_us(events: list[dict], calls: int) -> tuple[float, float]:
-    """The median over `calls` profiled calls of each call's GPU span (its first kernel's start
-    to its last kernel's end) and of its kernels' busy time (the union of their intervals), in
-    us. Each call launches the same kernels, so the time-ordered events split into `calls`
-    equal runs; a gap between kernels does not tell calls apart (the host may leave the GPU idle
-    for tens of us between one call's kernels)."""
-    if not events or len(events) % calls:
-        raise ValueError(f"{len(events)} kernel events do not split evenly into {calls} profiled calls")
-    ordered = sorted(events, key=lambda e: e["ts"])
-    size = len(ordered) // calls
-    groups = [ordered[i : i + size] for i in range(0, len(ordered), size)]
-    spans = [max(e["ts"] + e["dur"] for e in group) - group[0]["ts"] for group in groups]
-    return float(np.median(spans)), float(np.median([busy_time_us(group) for group in groups]))
+    """The medians over `calls` profiled calls (`call_runs`) of each call's GPU span
+    (`run_span_us`) and of its kernels' busy time (the union of their intervals), in us."""
+    runs = call_runs(events, calls)
+    return float(np.median([run_span_us(run) for run in runs])), float(np.median([busy_time_us(run) for run in runs]))
 
 
 def main(argv=None) -> None:

@@ -99,23 +99,34 @@ def busy_time_us(events: list[dict]) -> float:
     return total
 
 
-def kernel_gaps(events: list[dict], calls: int) -> tuple[float, list[tuple[str, int, float]]]:
-    """(the GPU's span per call in us, first kernel's start to last kernel's end; the idle
-    gaps before each kernel within a call as `per_name` rows, each gap under the name of the
-    kernel it came before). The events are cut into `calls` runs of equal length, in time."""
+def call_runs(events: list[dict], calls: int) -> list[list[dict]]:
+    """`events` in time order, cut into `calls` runs of equal length: one run a profiled call,
+    each call launching the same kernels (a gap between kernels does not tell calls apart; a
+    host may leave the GPU idle for tens of us inside one call)."""
     ordered = sorted(events, key=lambda e: e["ts"])
     per_call = len(ordered) // calls if calls and len(ordered) % calls == 0 else 0
     if not per_call:
         raise ValueError(f"{len(ordered)} kernel events do not split into {calls} calls of equal length")
-    span, gaps = 0.0, []
-    for c in range(calls):
-        run = ordered[c * per_call : (c + 1) * per_call]
+    return [ordered[c * per_call : (c + 1) * per_call] for c in range(calls)]
+
+
+def run_span_us(run: list[dict]) -> float:
+    """A run's first kernel's start to its last kernel's end, us."""
+    return max(e["ts"] + e["dur"] for e in run) - run[0]["ts"]
+
+
+def kernel_gaps(events: list[dict], calls: int) -> tuple[float, list[tuple[str, int, float]]]:
+    """(the GPU's span per call in us, first kernel's start to last kernel's end; the idle
+    gaps before each kernel within a call as `per_name` rows, each gap under the name of the
+    kernel it came before). The events are cut into calls by `call_runs`."""
+    runs = call_runs(events, calls)
+    gaps = []
+    for run in runs:
         end = run[0]["ts"] + run[0]["dur"]
-        span += max(e["ts"] + e["dur"] for e in run) - run[0]["ts"]
         for e in run[1:]:
             gaps.append({"name": e["name"], "dur": max(e["ts"] - end, 0.0)})
             end = max(end, e["ts"] + e["dur"])
-    return span / calls, per_name(gaps)
+    return sum(run_span_us(run) for run in runs) / calls, per_name(gaps)
 
 
 CALL_ANNOTATION = "profiled call"  # the host's span of each timed call's dispatch in the trace

@@ -405,7 +405,7 @@ def test_per_call_us_splits_a_profile_by_its_kernel_count_not_by_its_gaps():
         {"ts": 300.0, "dur": 1.0}, {"ts": 301.0, "dur": 100.0},
     ]
     assert per_call_us(events, 2) == (pytest.approx((141 + 101) / 2), pytest.approx(101))
-    with pytest.raises(ValueError, match="3 kernel events do not split evenly into 2 profiled calls"):
+    with pytest.raises(ValueError, match="3 kernel events do not split into 2 calls of equal length"):
         per_call_us(events[:3], 2)
 
 
