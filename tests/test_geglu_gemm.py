@@ -169,7 +169,7 @@ def test_kernel_path_converts_one_layer_of_a_float32_stack_not_the_whole_stack()
         (300, Tiling(programs=3, delay=1)),  # one MMA left in flight, its slot released a step late
     ],
 )
-def test_kernel_is_the_gemm_and_geglu_within_onebf16_unit(rows, tiling):
+def test_kernel_is_the_gemm_and_geglu_within_one_bf16_unit(rows, tiling):
     """The kernel against XLA's product rounded to bf16 and GeGLU in float32, for layer 1 of a
     two-layer stack read in place: equal but where the products' summation order flips the
     rounding of a gate or up value, and there by at most that flip carried through GeGLU (the
